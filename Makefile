@@ -1,0 +1,34 @@
+# objnerf: `make reproduce` runs the study, `make test` runs the tests. Both build .venv from
+# environment.lock first when it is missing or the lock (or pyproject.toml) changed since.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.objnerf-installed
+CORES ?= all
+
+.PHONY: env reproduce test bench clean-results
+
+env: $(STAMP)
+
+$(STAMP): environment.lock pyproject.toml
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip==26.3
+	# --no-deps: the lock is complete, and nothing it names may pull another torch build.
+	$(BIN)/python -m pip install --quiet --no-deps -r environment.lock
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python -c "import torch, bpy, pycolmap, snakemake, hydra, cv2, OpenEXR; print('environment ok: torch', torch.__version__)"
+	touch $@
+
+reproduce: $(STAMP)
+	$(BIN)/python -m objnerf.reproduce --cores $(CORES)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m objnerf.bench out=results/bench.json
+
+clean-results:
+	rm -rf results/* .snakemake

@@ -1,0 +1,1 @@
+defaults: [ideal_schema, _self_]

@@ -1,0 +1,2 @@
+defaults: [diorama_schema, _self_]
+objects: [laptop, book, cup, bluebell]

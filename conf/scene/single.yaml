@@ -1,0 +1,2 @@
+defaults: [single_schema, _self_]
+object: cup  # cup | laptop | book | bluebell

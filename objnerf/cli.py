@@ -1,0 +1,65 @@
+"""How every stage becomes a Hydra app with CONTRACT.md's error behaviour.
+
+``python -m objnerf.STAGE key=value ...`` composes ``conf/STAGE.yaml`` against the structured
+configs of :mod:`objnerf.config`, runs the stage, and turns an :class:`ObjnerfError` into one line
+on stderr and exit status 2 (no traceback; the stage has already removed anything partial).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from objnerf import config as schemas
+from objnerf.errors import ObjnerfError
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+EXIT_BAD_INPUT = 2
+
+
+def fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(EXIT_BAD_INPUT)
+
+
+def stage_main(config_name: str) -> Callable[[Callable[[DictConfig], Any]], Callable[[], None]]:
+    """Decorate ``run(cfg)`` into the stage's command-line entry point."""
+    import hydra
+
+    def decorate(run: Callable[[DictConfig], Any]) -> Callable[[], None]:
+        @functools.wraps(run)
+        def task(cfg: DictConfig) -> None:
+            try:
+                run(cfg)
+            except ObjnerfError as err:
+                fail(str(err))
+
+        def main() -> None:
+            schemas.register()
+            hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(task)()
+
+        return main
+
+    return decorate
+
+
+def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
+    """The config a stage would see for ``overrides``, for tests and the workflow."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    schemas.register()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+        cfg = hydra_compose(config_name=config_name, overrides=list(overrides or []))
+    return cfg
+
+
+def plain(cfg: DictConfig) -> dict[str, Any]:
+    """A resolved config as plain containers (for JSON provenance and metrics)."""
+    return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]

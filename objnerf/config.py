@@ -1,0 +1,254 @@
+"""Structured configs: the type of every key a stage accepts.
+
+The values live in ``conf/`` (one YAML per option of a group); the dataclasses here only say
+which keys exist and what type each has, so that ``cameras.raduis=1`` or ``train.steps=abc``
+fails before any work starts. Each ``conf/GROUP/OPTION.yaml`` starts with
+``defaults: [OPTION_schema, _self_]`` to pick its schema from :func:`register`.
+
+Range checks (``n_train >= 1``, ``0 < target_iou <= 1``) are done by the stages, which know what
+a value means, and fail with :class:`~objnerf.errors.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+# ----------------------------------------------------------------------------- scene
+
+
+@dataclass
+class SingleScene:
+    """One object centred on the table (baseline, instance-noise and pose-noise experiments)."""
+
+    kind: str = "single"
+    object: str = MISSING
+
+
+@dataclass
+class DioramaScene:
+    """All four objects on one table, close enough to occlude each other (Table II)."""
+
+    kind: str = "diorama"
+    objects: list[str] = MISSING
+
+
+# ----------------------------------------------------------------------------- cameras
+
+
+@dataclass
+class HemisphereCameras:
+    """Views spread evenly over the upper hemisphere around the scene centre.
+
+    Training view ``i`` does not depend on ``n_train``, so a smaller view count is a prefix of a
+    larger one and a sweep over view counts renders once."""
+
+    kind: str = "hemisphere"
+    radius: float = MISSING
+    n_train: int = MISSING
+    n_test: int = MISSING
+    min_elevation_deg: float = MISSING
+    max_elevation_deg: float = MISSING
+    fov_x_deg: float = MISSING
+
+
+@dataclass
+class ConstrainedCameras:
+    """A smooth robot-like path in front of the scene, limited in height and angle."""
+
+    kind: str = "constrained"
+    n_train: int = MISSING
+    n_test: int = MISSING
+    distance: float = MISSING
+    azimuth_range_deg: float = MISSING
+    height_min: float = MISSING
+    height_max: float = MISSING
+    look_jitter: float = MISSING
+    fov_x_deg: float = MISSING
+
+
+# ----------------------------------------------------------------------------- render
+
+
+@dataclass
+class RenderSettings:
+    width: int = MISSING
+    height: int = MISSING
+    samples: int = MISSING
+    threads: int = MISSING  # 0: all cores
+    texture_size: int = MISSING
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+@dataclass
+class IdealPoses:
+    kind: str = "ideal"
+
+
+@dataclass
+class NoisePoses:
+    """The paper's pose noise: eta ~ N(0, sigma_t^2 I) on the camera centre, and a turn about a
+    uniformly random axis through the centre by theta ~ N(0, sigma_r^2)."""
+
+    kind: str = "noise"
+    sigma_t: float = MISSING  # metres
+    sigma_r_deg: float = MISSING  # degrees
+
+
+@dataclass
+class SfmPoses:
+    """Poses estimated by structure-from-motion (pycolmap), aligned to the world by a similarity."""
+
+    kind: str = "sfm"
+    features: str = MISSING  # sift | orb
+    matcher: str = MISSING  # auto | sequential | exhaustive
+    max_features: int = MISSING
+    sequential_overlap: int = MISSING
+    threads: int = MISSING
+
+
+# ----------------------------------------------------------------------------- masks
+
+
+@dataclass
+class IdealMasks:
+    kind: str = "ideal"
+
+
+@dataclass
+class NoiseMasks:
+    """The paper's generator: circular patches on the boundary until IoU ~ target."""
+
+    kind: str = "noise"
+    target_iou: float = MISSING
+    tolerance: float = MISSING
+    min_pixels: int = MISSING
+
+
+@dataclass
+class SegmenterMasks:
+    """A real segmenter on the RGB image, standing in for MaskRCNN."""
+
+    kind: str = "segmenter"
+    method: str = MISSING  # grabcut
+    iterations: int = MISSING
+    use_depth: bool = MISSING
+
+
+@dataclass
+class FileMasks:
+    """Instance PNGs made elsewhere, one per frame, named as the dataset's frames."""
+
+    kind: str = "files"
+    dir: str = MISSING
+
+
+# ----------------------------------------------------------------------------- train / eval
+
+
+@dataclass
+class HashGrid:
+    """Multiresolution hash encoding; defaults are the paper's Table I."""
+
+    levels: int = MISSING
+    log2_table_size: int = MISSING
+    features_per_level: int = MISSING
+    base_resolution: int = MISSING
+    finest_resolution: int = MISSING
+
+
+@dataclass
+class TrainSettings:
+    steps: int = MISSING
+    rays_per_step: int = MISSING
+    n_views: Optional[int] = MISSING  # null: every training view; else the first n_views
+    depth: bool = MISSING
+    depth_weight: float = MISSING
+    optimize_extrinsics: bool = MISSING
+    lr: float = MISSING
+    extrinsics_lr_start: float = MISSING
+    extrinsics_lr_end: float = MISSING
+    checkpoint_every: int = MISSING
+    device: str = MISSING  # auto | cpu | cuda
+    field: HashGrid = field(default_factory=HashGrid)
+
+
+@dataclass
+class EvalSettings:
+    split: str = MISSING  # test | train
+    max_views: Optional[int] = MISSING
+    previews: int = MISSING
+
+
+# ----------------------------------------------------------------------------- stage apps
+
+
+@dataclass
+class RenderApp:
+    out_dir: str = MISSING
+    seed: int = 0
+    scene: Any = MISSING
+    cameras: Any = MISSING
+    render: RenderSettings = field(default_factory=RenderSettings)
+
+
+@dataclass
+class PosesApp:
+    in_dir: str = MISSING
+    out_dir: str = MISSING
+    seed: int = 0
+    poses: Any = MISSING
+
+
+@dataclass
+class MasksApp:
+    in_dir: str = MISSING
+    out_dir: str = MISSING
+    seed: int = 0
+    masks: Any = MISSING
+
+
+@dataclass
+class TrainApp:
+    data: str = MISSING
+    object: str = MISSING
+    out_dir: str = MISSING
+    seed: int = 0
+    train: TrainSettings = field(default_factory=TrainSettings)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+
+
+@dataclass
+class BenchApp:
+    out: str = MISSING
+    quick: bool = False
+
+
+GROUP_OPTIONS: dict[str, dict[str, type]] = {
+    "scene": {"single": SingleScene, "diorama": DioramaScene},
+    "cameras": {"hemisphere": HemisphereCameras, "constrained": ConstrainedCameras},
+    "render": {"default": RenderSettings},
+    "poses": {"ideal": IdealPoses, "noise": NoisePoses, "sfm": SfmPoses},
+    "masks": {"ideal": IdealMasks, "noise": NoiseMasks, "segmenter": SegmenterMasks, "files": FileMasks},
+    "train": {"default": TrainSettings},
+    "eval": {"default": EvalSettings},
+}
+
+APPS: dict[str, type] = {"render": RenderApp, "poses": PosesApp, "masks": MasksApp,
+                         "train": TrainApp, "bench": BenchApp}
+
+
+def register() -> None:
+    """Put every schema in Hydra's ConfigStore (``<option>_schema`` in its group, and
+    ``<app>_schema`` at the top)."""
+    store = ConfigStore.instance()
+    for group, options in GROUP_OPTIONS.items():
+        for option, schema in options.items():
+            store.store(group=group, name=f"{option}_schema", node=schema)
+    for app, schema in APPS.items():
+        store.store(name=f"{app}_schema", node=schema)
