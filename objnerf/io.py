@@ -138,6 +138,8 @@ def check_output_dir(out_dir: Path, marker: str) -> None:
     probe = parent
     while not probe.exists():
         probe = probe.parent
+    if not probe.is_dir():
+        raise ObjnerfError("out_dir", f"{out_dir} cannot be created: {probe} is not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ObjnerfError("out_dir", f"{out_dir} cannot be created: {probe} is not writable")
 

@@ -104,7 +104,7 @@ def render_dataset(cfg: DictConfig) -> Path:
                                   make_texture(texture_size, TEXTURE_SEEDS[name], name), TEXTURE_TILE_METRES[name])
                     for name, mesh in objects.items()}
         surfaces.update({name: Surface(mesh, 0, make_texture(texture_size, TEXTURE_SEEDS[name], name),
-                                       TEXTURE_TILE_METRES[name], roughness=0.8)
+                                       TEXTURE_TILE_METRES[name], camera_only=name != "table")
                          for name, mesh in shapes.room().items()})
         scene = BlenderScene(surfaces, intrinsics, cfg.render.samples, cfg.render.threads, cfg.seed)
         scene_objects = []

@@ -34,7 +34,7 @@ class Surface:
     pass_index: int  # instance id; 0 for the room
     texture: np.ndarray  # H x W x 3 sRGB in [0, 1]
     tile_metres: float  # the texture repeats every this many metres
-    roughness: float = 0.6
+    camera_only: bool = False  # seen by the camera but cast no shadow and bounce no light
 
 
 @contextlib.contextmanager
@@ -91,13 +91,19 @@ class BlenderScene:
         scene.cycles.use_denoising = False  # the denoiser smears the texture SIFT needs
         scene.cycles.seed = seed
         scene.cycles.filter_width = 0.01  # see the module docstring
-        scene.cycles.max_bounces = 4
-        scene.cycles.diffuse_bounces = 2
-        scene.cycles.glossy_bounces = 1
+        # Speed (measured on a 640x480 diorama frame, 2 cores): Principled -> Diffuse BSDF and
+        # camera-only walls and floor took 4.6 s to 2.8 s, fast GI in place of a second diffuse
+        # bounce to 2.4 s. The images stay shaded, with soft ambient light in every shadow.
+        scene.cycles.max_bounces = 2
+        scene.cycles.diffuse_bounces = 1
+        scene.cycles.glossy_bounces = 0
         scene.cycles.transmission_bounces = 0
         scene.cycles.transparent_max_bounces = 0
         scene.cycles.caustics_reflective = False
         scene.cycles.caustics_refractive = False
+        scene.cycles.use_light_tree = False
+        scene.cycles.use_fast_gi = True
+        scene.cycles.fast_gi_method = "REPLACE"
         render.resolution_x = self.intrinsics.w
         render.resolution_y = self.intrinsics.h
         render.resolution_percentage = 100
@@ -122,6 +128,7 @@ class BlenderScene:
         background = world.node_tree.nodes["Background"]
         background.inputs["Color"].default_value = (0.75, 0.80, 0.90, 1.0)
         background.inputs["Strength"].default_value = 1.2
+        world.light_settings.distance = 0.3  # fast GI's ambient-occlusion reach, metres
         self.scene.world = world
         sun_data = bpy.data.lights.new("sun", type="SUN")
         sun_data.energy = 3.0
@@ -137,6 +144,8 @@ class BlenderScene:
         mesh.update()
         obj = bpy.data.objects.new(name, mesh)
         obj.pass_index = surface.pass_index
+        if surface.camera_only:
+            obj.visible_diffuse = obj.visible_glossy = obj.visible_shadow = obj.visible_transmission = False
         obj.data.materials.append(self._material(name, surface))
         self.scene.collection.objects.link(obj)
 
@@ -150,8 +159,9 @@ class BlenderScene:
         material = bpy.data.materials.new(name)
         material.use_nodes = True
         nodes, links = material.node_tree.nodes, material.node_tree.links
-        shader = nodes["Principled BSDF"]
-        shader.inputs["Roughness"].default_value = surface.roughness
+        nodes.remove(nodes["Principled BSDF"])
+        shader = nodes.new("ShaderNodeBsdfDiffuse")
+        links.new(shader.outputs["BSDF"], nodes["Material Output"].inputs["Surface"])
         coords = nodes.new("ShaderNodeTexCoord")
         mapping = nodes.new("ShaderNodeMapping")
         mapping.inputs["Scale"].default_value = (1 / surface.tile_metres,) * 3
@@ -162,7 +172,7 @@ class BlenderScene:
         tex.interpolation = "Closest"  # crisp texels
         links.new(coords.outputs["Object"], mapping.inputs["Vector"])
         links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
-        links.new(tex.outputs["Color"], shader.inputs["Base Color"])
+        links.new(tex.outputs["Color"], shader.inputs["Color"])
         return material
 
     def render(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
