@@ -22,7 +22,7 @@ $(STAMP): environment.lock pyproject.toml
 	touch $@
 
 reproduce: $(STAMP)
-	$(BIN)/python -m objnerf.reproduce --cores $(CORES)
+	$(BIN)/snakemake --cores $(CORES) reproduce_all
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
