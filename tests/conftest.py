@@ -61,3 +61,28 @@ def run_stage(*args: str, cwd: Path | None = None, timeout: float = 600) -> subp
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.run([sys.executable, "-m", *args], cwd=cwd or REPO, env=env, capture_output=True,
                           text=True, timeout=timeout)
+
+
+def render_once(tmp_path_factory, name: str, *overrides: str) -> Path:
+    out = tmp_path_factory.mktemp("render") / name
+    result = run_stage("objnerf.render", f"out_dir={out}", *overrides)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+TINY_RENDER = ["render.width=80", "render.height=60", "render.samples=1", "render.texture_size=64"]
+
+
+@pytest.fixture(scope="session")
+def diorama(tmp_path_factory) -> Path:
+    """The four objects from the constrained path: 3 training and 1 test view of 80 x 60."""
+    return render_once(tmp_path_factory, "diorama", "scene=diorama", "cameras=constrained",
+                       "cameras.n_train=3", "cameras.n_test=1", *TINY_RENDER)
+
+
+@pytest.fixture(scope="session")
+def diorama_sequence(tmp_path_factory) -> Path:
+    """Enough of the constrained path for structure-from-motion: 30 views of 320 x 240."""
+    return render_once(tmp_path_factory, "sequence", "scene=diorama", "cameras=constrained",
+                       "cameras.n_train=30", "cameras.n_test=1", "render.width=320", "render.height=240",
+                       "render.samples=4")

@@ -16,18 +16,9 @@ from objnerf.geometry import pixel_rays, project
 from objnerf.mesh import point_triangle_distance, read_ply
 from objnerf.render import shapes
 from objnerf.render.cameras import hemisphere_rig
-from tests.conftest import run_stage
+from tests.conftest import TINY_RENDER, run_stage
 
-TINY = ["render.width=80", "render.height=60", "render.samples=1", "render.texture_size=64"]
-
-
-@pytest.fixture(scope="session")
-def diorama(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("render") / "diorama"
-    result = run_stage("objnerf.render", f"out_dir={out}", "scene=diorama", "cameras=constrained",
-                       "cameras.n_train=3", "cameras.n_test=1", *TINY)
-    assert result.returncode == 0, result.stderr
-    return out
+TINY = TINY_RENDER
 
 
 def back_project(dataset, frame, pixels_v, pixels_u):

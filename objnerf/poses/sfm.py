@@ -42,9 +42,6 @@ def colmap_threads(threads: int) -> int:
 def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
     """Run SfM on ``frames`` and return the poses of those that registered, aligned to the truth."""
     import pycolmap
-    from tqdm import tqdm
-
-    pycolmap.logging.minloglevel = 1  # warnings and errors only: progress is the bar below
     if cfg.features not in ("sift", "orb"):
         raise ObjnerfError("poses.features", f"unknown feature type {cfg.features!r}; allowed: sift, orb")
     if cfg.matcher not in ("auto", "sequential", "exhaustive"):
@@ -77,9 +74,10 @@ def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
         options.ba_refine_extra_params = False
         options.multiple_models = False
         options.random_seed = 0
-        with tqdm(total=len(names), desc="sfm: register", unit="image", dynamic_ncols=True) as bar:
-            models = pycolmap.incremental_mapping(database, image_dir, work / "sparse", options,
-                                                  next_image_callback=lambda: bar.update(1))
+        # No progress bar here: passing pycolmap 4.2.1 a next_image_callback (even one that only
+        # updates a bar) made the small reconstructions of our tests fail (seen here: ATE from
+        # 0.7 cm to 37 cm on the same 8 images). COLMAP's own log lines show the progress.
+        models = pycolmap.incremental_mapping(database, image_dir, work / "sparse", options)
     if not models:
         raise ObjnerfError("in_dir", f"structure-from-motion built no model from {len(frames)} training images "
                            f"({keypoints:.0f} keypoints per image): too little texture or overlap")
@@ -154,6 +152,7 @@ def _orb_features_and_matches(pycolmap, database: Path, image_dir: Path, names: 
     then verifies them geometrically."""
     import cv2
 
+    pycolmap.Database.open(database).close()  # import_images wants the file to exist
     pycolmap.import_images(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=names,
                            options=_reader_options(pycolmap, intrinsics))
     orb = cv2.ORB_create(nfeatures=cfg.max_features, scaleFactor=1.2, nlevels=8, fastThreshold=10)

@@ -33,8 +33,13 @@ LOOSE_BOX_MARGIN = 0.01  # ... and by at least 1 cm
 CAMERA_CLEARANCE = 0.05  # metres between the cameras' sphere and the objects' bounding sphere
 
 TEXTURE_SEEDS = {"cup": 11, "laptop": 12, "book": 13, "bluebell": 14, "table": 21, "floor": 22, "walls": 23}
-TEXTURE_TILE_METRES = {"cup": 0.12, "laptop": 0.25, "book": 0.2, "bluebell": 0.1,
-                       "table": 0.6, "floor": 1.2, "walls": 1.5}
+# Each texture spans the whole surface it covers (a tile at least the object's or the room's
+# size), because a pattern that repeats within a view gives SIFT matches that agree with a wrong
+# geometry (seen here: structure-from-motion on 14 low-resolution views collapsed with a 0.6 m
+# table tile and recovered with one tile per table). The room's textures get more texels.
+TEXTURE_TILE_METRES = {"cup": 0.12, "laptop": 0.35, "book": 0.26, "bluebell": 0.3,
+                       "table": 1.7, "floor": 5.0, "walls": 5.0}
+ROOM_TEXTURE_SCALE = 2  # room textures have this many times render.texture_size texels a side
 
 
 def object_names(scene_cfg) -> list[str]:
@@ -103,10 +108,10 @@ def render_dataset(cfg: DictConfig) -> Path:
         surfaces = {name: Surface(mesh, shapes.OBJECT_IDS[name],
                                   make_texture(texture_size, TEXTURE_SEEDS[name], name), TEXTURE_TILE_METRES[name])
                     for name, mesh in objects.items()}
-        surfaces.update({name: Surface(mesh, 0, make_texture(texture_size, TEXTURE_SEEDS[name], name),
+        surfaces.update({name: Surface(mesh, 0, make_texture(ROOM_TEXTURE_SCALE * texture_size, TEXTURE_SEEDS[name], name),
                                        TEXTURE_TILE_METRES[name], camera_only=name != "table")
                          for name, mesh in shapes.room().items()})
-        scene = BlenderScene(surfaces, intrinsics, cfg.render.samples, cfg.render.threads, cfg.seed)
+        scene = BlenderScene(surfaces, intrinsics, cfg.render.samples, cfg.render.threads)
         scene_objects = []
         for name, mesh in objects.items():
             write_ply(writer.staged(f"meshes/{name}.ply"), mesh)
@@ -117,7 +122,7 @@ def render_dataset(cfg: DictConfig) -> Path:
         frames, seconds, keypoints = [], [], []
         for index, (split, pose) in enumerate(tqdm(views, desc="render", unit="frame", dynamic_ncols=True)):
             start = time.perf_counter()
-            rgb, depth, ids = scene.render(pose)
+            rgb, depth, ids = scene.render(pose, sample_seed=cfg.seed * 100_003 + index)
             seconds.append(time.perf_counter() - start)
             keypoints.append(sift_keypoint_count(rgb))
             stem = f"{index:04d}"

@@ -56,8 +56,7 @@ def quiet_stdout():
 class BlenderScene:
     """A Cycles scene holding ``surfaces``, a camera with ``intrinsics``, a sun and a sky."""
 
-    def __init__(self, surfaces: dict[str, Surface], intrinsics: Intrinsics, samples: int,
-                 threads: int, seed: int):
+    def __init__(self, surfaces: dict[str, Surface], intrinsics: Intrinsics, samples: int, threads: int):
         with quiet_stdout():
             import bpy
 
@@ -66,7 +65,7 @@ class BlenderScene:
         self.intrinsics = intrinsics
         scene = bpy.context.scene
         self.scene = scene
-        self._setup_render(samples, threads, seed)
+        self._setup_render(samples, threads)
         self._setup_world()
         for name, surface in surfaces.items():
             self._add_surface(name, surface)
@@ -81,7 +80,7 @@ class BlenderScene:
         scene.camera = self.camera
         self._workdir = tempfile.TemporaryDirectory(prefix="objnerf-render-")
 
-    def _setup_render(self, samples: int, threads: int, seed: int) -> None:
+    def _setup_render(self, samples: int, threads: int) -> None:
         scene = self.scene
         render = scene.render
         render.engine = "CYCLES"
@@ -89,7 +88,6 @@ class BlenderScene:
         scene.cycles.samples = samples
         scene.cycles.use_adaptive_sampling = False
         scene.cycles.use_denoising = False  # the denoiser smears the texture SIFT needs
-        scene.cycles.seed = seed
         scene.cycles.filter_width = 0.01  # see the module docstring
         # Speed (measured on a 640x480 diorama frame, 2 cores): Principled -> Diffuse BSDF and
         # camera-only walls and floor took 4.6 s to 2.8 s, fast GI in place of a second diffuse
@@ -175,11 +173,17 @@ class BlenderScene:
         links.new(tex.outputs["Color"], shader.inputs["Color"])
         return material
 
-    def render(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(self, c2w: np.ndarray, sample_seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render the view ``c2w`` (OpenGL camera-to-world, as Blender's) and return 8-bit sRGB
-        ``rgb`` (H x W x 3), float32 z-depth in metres (0: no surface) and uint16 instance ids."""
+        ``rgb`` (H x W x 3), float32 z-depth in metres (0: no surface) and uint16 instance ids.
+
+        ``sample_seed`` must differ between views: with one seed, Cycles' sampling noise is the
+        same pattern at the same pixels in every view, and SIFT matches that pattern across views
+        as if the camera had not moved (seen here: structure-from-motion collapsed).
+        """
         import OpenEXR
 
+        self.scene.cycles.seed = sample_seed
         self.camera.matrix_world = _to_blender_matrix(c2w)
         path = Path(self._workdir.name) / "view.exr"
         self.scene.render.filepath = str(path)
