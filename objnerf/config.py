@@ -173,6 +173,8 @@ class TrainSettings:
     lr: float = MISSING
     extrinsics_lr_start: float = MISSING
     extrinsics_lr_end: float = MISSING
+    samples_per_diagonal: int = MISSING
+    occupancy_resolution: int = MISSING
     checkpoint_every: int = MISSING
     device: str = MISSING  # auto | cpu | cuda
     field: HashGrid = field(default_factory=HashGrid)

@@ -8,6 +8,8 @@ optimize_extrinsics: false
 lr: 0.01                 # Instant-NGP
 extrinsics_lr_start: 3.3e-4   # the paper, decayed exponentially ...
 extrinsics_lr_end: 1.0e-5     # ... to this
+samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / this
+occupancy_resolution: 32      # cells per side of the occupancy grid over the loose box
 checkpoint_every: 250
 device: auto             # auto: cuda when available, else cpu
 field:

@@ -1,0 +1,102 @@
+"""The multiresolution hash encoding of Instant-NGP (Müller et al. 2022), in plain PyTorch.
+
+For level ``l`` of ``L`` the grid resolution is ``N_l = floor(N_min * b^l)`` with growth
+``b = exp((ln N_max - ln N_min) / (L - 1))``. A point ``x`` in the unit cube falls in the cell
+with corners ``floor(x N_l) + {0, 1}^3``; each corner indexes a table of ``T`` entries of ``F``
+features, directly (``i + j (N_l + 1) + k (N_l + 1)^2``) when the level's ``(N_l + 1)^3`` corners
+fit in the table, else through the spatial hash
+``(i * 1) xor (j * 2654435761) xor (k * 805459861) mod T``. The level's feature is the trilinear
+blend of its 8 corners; the encoding concatenates the levels (L * F values).
+
+Worked example (one level, N = 1, a table holding corner values 0..7 by direct index): the cube's
+centre blends all 8 corners equally and encodes to 3.5.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+PRIMES = (1, 2654435761, 805459861)
+
+
+@dataclass(frozen=True)
+class HashGridConfig:
+    levels: int = 16
+    log2_table_size: int = 19
+    features_per_level: int = 2
+    base_resolution: int = 16
+    finest_resolution: int = 2048
+
+    @property
+    def table_size(self) -> int:
+        return 2 ** self.log2_table_size
+
+    def resolutions(self) -> list[int]:
+        if self.levels == 1:
+            return [self.base_resolution]
+        growth = math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
+        return [int(math.floor(self.base_resolution * growth**level)) for level in range(self.levels)]
+
+    def level_is_dense(self, resolution: int) -> bool:
+        return (resolution + 1) ** 3 <= self.table_size
+
+    @property
+    def output_dim(self) -> int:
+        return self.levels * self.features_per_level
+
+
+CORNER_OFFSETS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+
+
+def corner_indices(cell: torch.Tensor, resolution: int, table_size: int, dense: bool) -> torch.Tensor:
+    """Table indices of the 8 corners of each cell (N x 3 int64 lower corners) -> N x 8."""
+    corners = cell[:, None, :] + CORNER_OFFSETS.to(cell.device)[None]
+    if dense:
+        side = resolution + 1
+        return corners[..., 0] + side * (corners[..., 1] + side * corners[..., 2])
+    hashed = corners[..., 0] * PRIMES[0]
+    hashed = torch.bitwise_xor(hashed, corners[..., 1] * PRIMES[1])
+    hashed = torch.bitwise_xor(hashed, corners[..., 2] * PRIMES[2])
+    return torch.remainder(hashed, table_size)
+
+
+def cell_and_weights(points: torch.Tensor, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower cell corner (int64) and the 8 trilinear weights of each point in [0, 1]^3.
+
+    Points on the upper boundary (x = 1) fall in the last cell with weight 1 on its far face.
+    """
+    scaled = points * resolution
+    cell = torch.clamp(torch.floor(scaled), 0, resolution - 1)
+    frac = scaled - cell
+    offsets = CORNER_OFFSETS.to(points.device, points.dtype)
+    weights = torch.where(offsets[None] > 0, frac[:, None, :], 1 - frac[:, None, :]).prod(dim=-1)
+    return cell.long(), weights
+
+
+class HashGridReference(nn.Module):
+    """The plain PyTorch hash encoding: the reference the fast path is checked against."""
+
+    def __init__(self, config: HashGridConfig):
+        super().__init__()
+        self.config = config
+        self.resolutions = config.resolutions()
+        # Instant-NGP initialises the tables uniformly in [-1e-4, 1e-4]
+        self.tables = nn.Parameter(torch.empty(config.levels, config.table_size, config.features_per_level).uniform_(-1e-4, 1e-4))
+
+    @property
+    def output_dim(self) -> int:
+        return self.config.output_dim
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """``points``: N x 3 in [0, 1]^3 -> N x (L F) features."""
+        features = []
+        for level, resolution in enumerate(self.resolutions):
+            cell, weights = cell_and_weights(points, resolution)
+            index = corner_indices(cell, resolution, self.config.table_size, self.config.level_is_dense(resolution))
+            corner_features = self.tables[level][index]  # N x 8 x F
+            features.append((weights[..., None].to(corner_features.dtype) * corner_features).sum(dim=1))
+        return torch.cat(features, dim=-1)

@@ -1,0 +1,81 @@
+"""The object's radiance field, as in Instant-NGP: hash encoding -> density MLP -> colour MLP.
+
+- density MLP: one hidden layer of 64, 16 outputs; ``sigma = exp(out[0])`` (Instant-NGP's
+  truncated exponential), the other 15 are geometry features for the colour MLP;
+- colour MLP: the 15 features and the view direction in real spherical harmonics up to degree 3
+  (16 values), two hidden layers of 64, sigmoid RGB.
+
+Positions are world metres; the field normalises them into the object's loose box.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from objnerf.train.encoding import HashGridConfig, HashGridReference
+
+
+class TruncExp(torch.autograd.Function):
+    """``exp`` whose gradient is clamped at ``exp(15)``, so a large raw density cannot blow up
+    training (Instant-NGP, ``trunc_exp``)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(torch.clamp(x, max=15.0))
+
+
+def spherical_harmonics_deg3(directions: torch.Tensor) -> torch.Tensor:
+    """Real spherical harmonics of unit directions (N x 3), degrees 0 to 3: N x 16."""
+    x, y, z = directions.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    return torch.stack([
+        torch.full_like(x, 0.28209479177387814),
+        -0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x,
+        1.0925484305920792 * x * y, -1.0925484305920792 * y * z, 0.94617469575755997 * zz - 0.31539156525252005,
+        -1.0925484305920792 * x * z, 0.54627421529603959 * (xx - yy),
+        0.59004358992664352 * y * (-3.0 * xx + yy), 2.8906114426405538 * x * y * z,
+        0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
+        0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
+        0.59004358992664352 * x * (-xx + 3.0 * yy),
+    ], dim=-1)
+
+
+def make_encoding(config: HashGridConfig, implementation: str = "auto") -> nn.Module:
+    """The hash encoding to train with: the plain reference (the only one so far)."""
+    if implementation not in ("auto", "reference"):
+        raise ValueError(f"unknown encoding implementation {implementation!r}")
+    return HashGridReference(config)
+
+
+class ObjectField(nn.Module):
+    def __init__(self, aabb: torch.Tensor, grid: HashGridConfig, implementation: str = "auto", hidden: int = 64):
+        super().__init__()
+        self.register_buffer("aabb", aabb.float().clone())
+        self.encoding = make_encoding(grid, implementation)
+        self.density_net = nn.Sequential(nn.Linear(self.encoding.output_dim, hidden), nn.ReLU(), nn.Linear(hidden, 16))
+        self.colour_net = nn.Sequential(nn.Linear(15 + 16, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                        nn.Linear(hidden, 3))
+
+    def normalise(self, positions: torch.Tensor) -> torch.Tensor:
+        """World metres -> the unit cube of the loose box (clamped onto it)."""
+        return ((positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
+
+    def geometry(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.density_net(self.encoding(self.normalise(positions)))
+        return TruncExp.apply(out[:, 0]), out[:, 1:]
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        return self.geometry(positions)[0]
+
+    def forward(self, positions: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sigma`` (N) and ``rgb`` (N x 3) at world ``positions`` seen along unit ``directions``."""
+        sigma, features = self.geometry(positions)
+        rgb = torch.sigmoid(self.colour_net(torch.cat([features, spherical_harmonics_deg3(directions)], dim=-1)))
+        return sigma, rgb

@@ -1,0 +1,193 @@
+"""Training's building blocks against independent references, and a real (tiny) training run."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from objnerf.cli import compose
+from objnerf.train.encoding import HashGridConfig, HashGridReference
+from objnerf.train.rays import MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, hat, intersect_aabb, se3_exp
+from objnerf.train.render import compositing_weights
+from tests.conftest import render_once, run_stage
+
+
+def test_weights_of_a_constant_density_slab():
+    sigma, length, m = 7.0, 0.5, 400
+    deltas = torch.full((1, m), length / m, dtype=torch.float64)
+    weights, final = compositing_weights(torch.full((1, m), sigma, dtype=torch.float64), deltas)
+    i = np.arange(m)
+    step = length / m
+    expected = np.exp(-sigma * i * step) * (1 - np.exp(-sigma * step))  # T_i (1 - exp(-sigma delta))
+    np.testing.assert_allclose(weights[0].numpy(), expected, rtol=1e-10)
+    assert math.isclose(float(weights.sum()), 1 - math.exp(-sigma * length), rel_tol=1e-10)
+    assert math.isclose(float(final), math.exp(-sigma * length), rel_tol=1e-10)
+    # expected termination depth: int_0^L t sigma exp(-sigma t) dt = 1/sigma - (L + 1/sigma) exp(-sigma L)
+    t_mid = (i + 0.5) * step
+    closed = 1 / sigma - (length + 1 / sigma) * math.exp(-sigma * length)
+    assert abs(float((weights[0].numpy() * t_mid).sum()) - closed) < step
+
+
+def test_aabb_clipping_against_brute_force():
+    rng = np.random.default_rng(0)
+    aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]], dtype=torch.float64)
+    origins = torch.from_numpy(rng.uniform(-1, 1, (300, 3)))
+    directions = torch.from_numpy(rng.normal(size=(300, 3)))
+    aim = torch.from_numpy(rng.uniform(aabb[0].numpy(), aabb[1].numpy(), (150, 3)))
+    directions[:150] = aim - origins[:150]  # half of the rays go through the box
+    directions /= directions.norm(dim=-1, keepdim=True)
+    t_near, t_far = intersect_aabb(origins, directions, aabb)
+    t = torch.linspace(0, 4, 40001, dtype=torch.float64)
+    points = origins[:, None] + t[None, :, None] * directions[:, None]
+    inside = ((points >= aabb[0]) & (points <= aabb[1])).all(-1)
+    step = float(t[1])
+    for ray in range(300):
+        hit = inside[ray].nonzero()
+        if len(hit) == 0:
+            assert not torch.isfinite(t_near[ray])
+            continue
+        assert abs(float(t_near[ray]) - float(t[hit[0]])) <= step + 1e-12
+        assert abs(float(t_far[ray]) - float(t[hit[-1]])) <= step + 1e-12
+    assert torch.isfinite(t_near).sum() > 30 and (~torch.isfinite(t_near)).sum() > 30
+
+
+def test_ray_regions_in_a_hand_built_two_object_scene():
+    # Camera at the origin looking along +x. Object 1 (the one trained) has its box at x in [2, 3];
+    # object 2's box sits in front of it at x in [1, 1.5] and y in [0, 1]; object 3's box is
+    # behind, at x in [4, 5].
+    boxes = {1: [[2, -1, -1], [3, 1, 1]], 2: [[1, 0, -1], [1.5, 1, 1]], 3: [[4, -1, -1], [5, 1, 1]]}
+    origins = torch.zeros(6, 3)
+    directions = torch.tensor([[1.0, 0.1, 0.0],   # id 1: positive
+                               [1.0, 0.3, 0.0],   # id 2, whose box is in front: masked
+                               [1.0, -0.2, 0.0],  # id 3, behind the object's box: negative
+                               [1.0, -0.3, 0.1],  # id 0, background through the box: negative
+                               [1.0, 0.3, 0.0],   # id 0 behind object 2's box: still negative
+                               [0.0, 1.0, 0.0]])  # misses object 1's box: never sampled
+    directions /= directions.norm(dim=-1, keepdim=True)
+    ids = torch.tensor([1, 2, 3, 0, 0, 2])
+    t_near = {k: intersect_aabb(origins, directions, torch.tensor(b, dtype=torch.float32))[0] for k, b in boxes.items()}
+    regions = assign_regions(ids, 1, t_near[1], t_near)
+    assert regions.tolist() == [POSITIVE, MASKED, NEGATIVE, NEGATIVE, NEGATIVE, MISSES]
+
+
+def test_se3_exp_against_the_matrix_exponential():
+    rng = np.random.default_rng(1)
+    twists = np.concatenate([rng.normal(size=(20, 6)), 1e-6 * rng.normal(size=(3, 6)), np.zeros((1, 6))])
+    twists[:5, 3:] *= 2.5  # large rotations too
+    ours = se3_exp(torch.from_numpy(twists)).numpy()
+    for xi, mine in zip(twists, ours):
+        generator = np.zeros((4, 4))
+        generator[:3, :3] = hat(torch.from_numpy(xi[None, 3:]))[0].numpy()
+        generator[:3, 3] = xi[:3]
+        np.testing.assert_allclose(mine, scipy.linalg.expm(generator), atol=1e-12)
+
+
+def slow_hash_encoding(table: np.ndarray, config: HashGridConfig, point: np.ndarray) -> tuple[np.ndarray, list]:
+    """One point, one loop per level and corner, in float64: the textbook definition. Returns the
+    features and, for the gradient, (level, index, weight) of every corner used."""
+    features, uses = [], []
+    for level, resolution in enumerate(config.resolutions()):
+        scaled = point * resolution
+        cell = np.minimum(np.floor(scaled), resolution - 1).astype(np.int64)
+        frac = scaled - cell
+        value = np.zeros(config.features_per_level)
+        for corner in itertools.product((0, 1), repeat=3):
+            c = cell + np.array(corner)
+            if (resolution + 1) ** 3 <= config.table_size:
+                index = c[0] + (resolution + 1) * (c[1] + (resolution + 1) * c[2])
+            else:
+                index = ((c[0] * 1) ^ (c[1] * 2654435761) ^ (c[2] * 805459861)) % config.table_size
+            weight = np.prod([frac[a] if corner[a] else 1 - frac[a] for a in range(3)])
+            value += weight * table[level, index]
+            uses.append((level, index, weight))
+        features.append(value)
+    return np.concatenate(features), uses
+
+
+def test_hash_encoding_against_a_slow_loop():
+    config = HashGridConfig(levels=6, log2_table_size=10, features_per_level=2, base_resolution=4, finest_resolution=64)
+    dense = [config.level_is_dense(r) for r in config.resolutions()]
+    assert any(dense) and not all(dense), "the test needs dense and hashed levels"
+    encoding = HashGridReference(config).double()
+    with torch.no_grad():
+        encoding.tables.uniform_(-1, 1)
+    rng = np.random.default_rng(2)
+    points = np.concatenate([rng.random((40, 3)),
+                             np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.25, 0.5, 0.75], [1.0, 0.0, 0.5]]),
+                             np.array([[k / 16, 3 / 16, 1.0] for k in range(17)])])  # on cell boundaries
+    ours = encoding(torch.from_numpy(points))
+    upstream = torch.from_numpy(rng.normal(size=ours.shape))
+    (ours * upstream).sum().backward()
+    table = encoding.tables.detach().numpy()
+    expected_grad = np.zeros_like(table)
+    for p, point in enumerate(points):
+        value, uses = slow_hash_encoding(table, config, point)
+        np.testing.assert_allclose(ours[p].detach().numpy(), value, rtol=1e-12, atol=1e-14)
+        f = config.features_per_level
+        for level, index, weight in uses:
+            expected_grad[level, index] += weight * upstream[p, level * f:(level + 1) * f].numpy()
+    np.testing.assert_allclose(encoding.tables.grad.numpy(), expected_grad, rtol=1e-10, atol=1e-12)
+
+
+SMALL_TRAIN = ["train.rays_per_step=1024", "train.field.levels=8", "train.field.log2_table_size=14",
+               "train.field.finest_resolution=256", "train.samples_per_diagonal=128", "train.occupancy_resolution=16"]
+
+
+@pytest.fixture(scope="session")
+def cup_close(tmp_path_factory) -> Path:
+    """A few close views of the cup, small images: an object the test can overfit quickly."""
+    return render_once(tmp_path_factory, "cup", "scene.object=cup", "cameras.radius=0.22", "cameras.n_train=8",
+                       "cameras.n_test=2", "render.width=64", "render.height=48", "render.samples=2",
+                       "render.texture_size=128")
+
+
+def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    result = run_stage("objnerf.train", f"data={cup_close}", "object=cup", f"out_dir={out}", "train.steps=150",
+                       "eval.split=train", *SMALL_TRAIN)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iou"] > 0.9, metrics
+    assert metrics["depth_mae_cm"] < 3.0, metrics  # sane; the cup's cavity needs far more steps than this
+    assert metrics["steps"] == 150 and metrics["eval_split"] == "train" and metrics["n_eval_views"] == 8
+    assert metrics["config"]["train.depth"] is True and metrics["object"] == "cup"
+    for frame in range(8):
+        depth = np.load(out / "renders" / f"{frame:04d}_depth.npy")
+        opacity = np.load(out / "renders" / f"{frame:04d}_opacity.npy")
+        assert depth.shape == opacity.shape == (48, 64) and depth.dtype == opacity.dtype == np.float32
+        assert 0 <= opacity.min() and opacity.max() <= 1
+    assert (out / "renders" / "0000_silhouette.png").exists() and (out / "config.yaml").exists()
+    assert not (tmp_path / ".run.checkpoint.pt").exists()
+
+
+def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
+    from objnerf.train.__main__ import Trainer, fingerprint, prepare, save_checkpoint
+
+    out = tmp_path / "run"
+    overrides = [f"data={cup_close}", "object=cup", f"out_dir={out}", "train.steps=12", "eval.max_views=1", *SMALL_TRAIN]
+    cfg = compose("train", overrides)
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    for _ in range(7):
+        trainer.train_step()
+    save_checkpoint(tmp_path / ".run.checkpoint.pt", trainer, fingerprint(cfg))  # as if killed at step 7
+    result = run_stage("objnerf.train", *overrides)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resuming from step 7" in result.stderr
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 12
+    assert not (tmp_path / ".run.checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
+                                           ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split")])
+def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
+    result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1].startswith(f"error: {key}:"), result.stderr[-2000:]
+    assert not (tmp_path / "run").exists()
