@@ -177,6 +177,7 @@ class TrainSettings:
     occupancy_resolution: int = MISSING
     checkpoint_every: int = MISSING
     device: str = MISSING  # auto | cpu | cuda
+    encoding: str = MISSING  # auto | fused | reference
     field: HashGrid = field(default_factory=HashGrid)
 
 
@@ -229,6 +230,10 @@ class TrainApp:
 class BenchApp:
     out: str = MISSING
     quick: bool = False
+    ttq_width: int = MISSING
+    ttq_height: int = MISSING
+    budget_s: float = MISSING
+    check_every_s: float = MISSING
 
 
 GROUP_OPTIONS: dict[str, dict[str, type]] = {

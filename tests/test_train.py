@@ -191,3 +191,33 @@ def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, k
     assert result.returncode == 2, result.stderr[-2000:]
     assert result.stderr.strip().splitlines()[-1].startswith(f"error: {key}:"), result.stderr[-2000:]
     assert not (tmp_path / "run").exists()
+
+
+def test_fused_encoding_matches_the_reference():
+    from objnerf.train import fused
+
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    config = HashGridConfig(levels=8, log2_table_size=12, features_per_level=2, base_resolution=4, finest_resolution=256)
+    dense = [config.level_is_dense(r) for r in config.resolutions()]
+    assert any(dense) and not all(dense)
+    reference = HashGridReference(config)
+    fast = fused.HashGridFused(config)
+    with torch.no_grad():
+        reference.tables.uniform_(-1, 1)
+        fast.tables.copy_(reference.tables)
+    rng = np.random.default_rng(3)
+    points = np.concatenate([rng.random((5000, 3)), np.eye(3), np.ones((1, 3)), np.zeros((1, 3)),
+                             np.array([[k / 64, (k % 7) / 8, 1.0] for k in range(65)])]).astype(np.float32)
+    p_ref = torch.from_numpy(points).requires_grad_(True)
+    p_fast = torch.from_numpy(points.copy()).requires_grad_(True)
+    out_ref, out_fast = reference(p_ref), fast(p_fast)
+    upstream = torch.from_numpy(rng.normal(size=out_ref.shape).astype(np.float32))
+    (out_ref * upstream).sum().backward()
+    (out_fast * upstream).sum().backward()
+
+    def relative(a, b):
+        return float((a - b).norm() / b.norm())
+
+    assert relative(out_fast, out_ref) <= 1e-5
+    assert relative(fast.tables.grad, reference.tables.grad) <= 1e-5
+    assert relative(p_fast.grad, p_ref.grad) <= 1e-5

@@ -47,10 +47,22 @@ def spherical_harmonics_deg3(directions: torch.Tensor) -> torch.Tensor:
     ], dim=-1)
 
 
+ENCODINGS = ("auto", "fused", "reference")
+
+
 def make_encoding(config: HashGridConfig, implementation: str = "auto") -> nn.Module:
-    """The hash encoding to train with: the plain reference (the only one so far)."""
-    if implementation not in ("auto", "reference"):
+    """The hash encoding to train with. ``auto``: the fused CPU kernel when it builds here (it
+    falls back to the reference by itself on CUDA tensors), else the plain reference."""
+    if implementation not in ENCODINGS:
         raise ValueError(f"unknown encoding implementation {implementation!r}")
+    if implementation == "reference":
+        return HashGridReference(config)
+    from objnerf.train import fused
+
+    if fused.available():
+        return fused.HashGridFused(config)
+    if implementation == "fused":
+        raise RuntimeError("the fused hash grid could not be built here")
     return HashGridReference(config)
 
 
@@ -59,8 +71,8 @@ class ObjectField(nn.Module):
         super().__init__()
         self.register_buffer("aabb", aabb.float().clone())
         self.encoding = make_encoding(grid, implementation)
-        self.density_net = nn.Sequential(nn.Linear(self.encoding.output_dim, hidden), nn.ReLU(), nn.Linear(hidden, 16))
-        self.colour_net = nn.Sequential(nn.Linear(15 + 16, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        self.density_net = nn.Sequential(nn.Linear(self.encoding.output_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 16))
+        self.colour_net = nn.Sequential(nn.Linear(15 + 16, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
                                         nn.Linear(hidden, 3))
 
     def normalise(self, positions: torch.Tensor) -> torch.Tensor:

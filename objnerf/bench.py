@@ -1,0 +1,156 @@
+"""``python -m objnerf.bench out=FILE.json``: speed of the default (fused) path against the plain
+PyTorch reference, measured in one run on the same inputs.
+
+- ``encoding_points_per_s``: hash encoding forward + backward at the paper's configuration,
+  262144 random points, median of 5 repeats;
+- ``train_samples_per_s`` / ``train_rays_per_s``: full training steps (sampling, encoding, MLPs,
+  compositing, backward, optimiser) at the paper's configuration with 4096 rays a step, median
+  over steps after a warm-up, on a small rendered cup dataset;
+- ``time_to_quality_s``: training wall seconds until the cup (hemisphere radius 0.6, 100
+  training views, depth on) first reaches depth MAE <= 1 cm and IoU >= 0.95 on its test views,
+  checked every ``check_every_s`` seconds of training up to ``budget_s``; null if never.
+
+``quick=true`` skips time-to-quality and uses fewer steps (for a smoke check).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from objnerf import io
+from objnerf.cli import compose, stage_main
+from objnerf.train.encoding import HashGridConfig, HashGridReference
+from objnerf.train.field import make_encoding
+
+ENCODING_POINTS = 262144
+TTQ_MAE_CM, TTQ_IOU = 1.0, 0.95
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = f", CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}{gpu}, {platform.system()} {platform.machine()}"
+
+
+def encoding_throughput(implementation: str, repeats: int) -> float:
+    torch.manual_seed(0)
+    encoding = make_encoding(HashGridConfig(), implementation)
+    points = torch.rand(ENCODING_POINTS, 3, generator=torch.Generator().manual_seed(1))
+    upstream = torch.randn(ENCODING_POINTS, encoding.output_dim, generator=torch.Generator().manual_seed(2))
+    times = []
+    for _ in range(repeats + 1):
+        encoding.tables.grad = None
+        start = time.perf_counter()
+        (encoding(points) * upstream).sum().backward()
+        times.append(time.perf_counter() - start)
+    return ENCODING_POINTS / statistics.median(times[1:])
+
+
+def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) -> Path:
+    """A cup dataset (hemisphere radius 0.6), rendered once and reused by later bench runs."""
+    if (out / "transforms.json").exists():
+        return out
+    from objnerf.render.__main__ import render_dataset
+
+    cfg = compose("render", [f"out_dir={out}", "scene=single", "scene.object=cup", "cameras.radius=0.6",
+                             f"cameras.n_train={n_train}", f"cameras.n_test={n_test}", f"render.width={width}",
+                             f"render.height={height}", "render.samples=8"])
+    return render_dataset(cfg)
+
+
+def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float]:
+    from objnerf.train.__main__ import Trainer, prepare
+
+    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.encoding={implementation}",
+                            f"train.steps={warmup + steps}"])
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    trainer.warmup = 0  # measure with the occupancy grid active, as most of training runs
+    samples_per_s, rays_per_s = [], []
+    for step in range(warmup + steps):
+        start = time.perf_counter()
+        _, samples = trainer.train_step()
+        seconds = time.perf_counter() - start
+        if step >= warmup:
+            samples_per_s.append(samples / seconds)
+            rays_per_s.append(cfg.train.rays_per_step / seconds)
+    return statistics.median(samples_per_s), statistics.median(rays_per_s)
+
+
+def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> float | None:
+    from objnerf.train.__main__ import Trainer, evaluate, prepare
+
+    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.depth=true",
+                            "train.steps=100000", "eval.previews=0"])
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    trained, next_check = 0.0, check_every_s
+    while trained < budget_s:
+        start = time.perf_counter()
+        trainer.train_step()
+        trained += time.perf_counter() - start
+        if trained >= next_check:
+            next_check += check_every_s
+            with tempfile.TemporaryDirectory() as scratch:
+                metrics = evaluate(cfg, trainer, Path(scratch))
+            print(f"  {trained:6.1f} s trained: depth MAE {metrics['depth_mae_cm']:.3f} cm, IoU {metrics['iou']:.4f}")
+            if metrics["depth_mae_cm"] <= TTQ_MAE_CM and metrics["iou"] >= TTQ_IOU:
+                return trained
+    return None
+
+
+def run(cfg: DictConfig) -> dict:
+    quick = cfg.quick
+    data_root = Path(os.environ.get("OBJNERF_BENCH_DATA", "results/bench-data"))
+    result = {"machine": machine(), "encoding_points_per_s": {}, "train_samples_per_s": {}, "train_rays_per_s": {}}
+    for implementation, label in (("auto", "default"), ("reference", "reference")):
+        result["encoding_points_per_s"][label] = encoding_throughput(implementation, repeats=3 if quick else 5)
+    small = render_cup(data_root / "cup-160x120", 20, 2, 160, 120)
+    steps, warmup = (5, 3) if quick else (15, 5)
+    for implementation, label in (("auto", "default"), ("reference", "reference")):
+        samples, rays = train_step_throughput(small, implementation, steps, warmup)
+        result["train_samples_per_s"][label] = samples
+        result["train_rays_per_s"][label] = rays
+    result["time_to_quality_s"] = None
+    if not quick:
+        width, height = cfg.ttq_width, cfg.ttq_height
+        full = render_cup(data_root / f"cup-{width}x{height}", 100, 10, width, height)
+        result["time_to_quality_s"] = time_to_quality(full, cfg.budget_s, cfg.check_every_s)
+        result["time_to_quality_dataset"] = f"cup, radius 0.6, 100 training views, {width}x{height}, 10 test views"
+    result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
+                        for k in ("encoding_points_per_s", "train_samples_per_s")}
+    return result
+
+
+def table(result: dict) -> str:
+    rows = ["| measure | default | reference | ratio |", "|---|---|---|---|"]
+    for key in ("encoding_points_per_s", "train_samples_per_s", "train_rays_per_s"):
+        d, r = result[key]["default"], result[key]["reference"]
+        rows.append(f"| {key} | {d:,.0f} | {r:,.0f} | {d / r:.1f}x |")
+    ttq = result["time_to_quality_s"]
+    rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.0f}'} | | |")
+    return "\n".join(rows) + f"\n\nmachine: {result['machine']}"
+
+
+@stage_main("bench")
+def main(cfg: DictConfig) -> None:
+    result = run(cfg)
+    io.write_json(Path(cfg.out), result)
+    print(table(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""The fused CPU hash encoding: ``csrc/hashgrid.cpp`` compiled once with
+``torch.utils.cpp_extension`` and cached in ``build/torch_extensions`` (``make`` builds it at
+install time; a missing build is compiled on first use, about a minute).
+
+:class:`HashGridFused` has the same parameters and outputs as
+:class:`~objnerf.train.encoding.HashGridReference` and is used automatically for float32 CPU
+tensors; on CUDA, or if the extension cannot be built, the reference runs instead.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+from objnerf.train.encoding import HashGridConfig, HashGridReference
+
+SOURCE = Path(__file__).resolve().parent / "csrc" / "hashgrid.cpp"
+BUILD_DIR = Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+
+
+@functools.cache
+def extension():
+    """The compiled module, or None (with one warning) when it cannot be built here."""
+    from torch.utils.cpp_extension import load
+
+    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    try:
+        return load(name="objnerf_hashgrid", sources=[str(SOURCE)], build_directory=str(BUILD_DIR),
+                    extra_cflags=["-O3", "-march=native", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=False)
+    except Exception as err:  # a missing compiler must not stop training: the reference still works
+        warnings.warn(f"fused hash grid unavailable, using the plain PyTorch encoding ({type(err).__name__}: {err})")
+        return None
+
+
+def available() -> bool:
+    return extension() is not None
+
+
+class _HashGridFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points, tables, resolutions, dense):
+        points = points.contiguous()
+        ctx.save_for_backward(points, tables)
+        ctx.resolutions, ctx.dense = resolutions, dense
+        return extension().forward(points, tables, resolutions, dense)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        points, tables = ctx.saved_tensors
+        grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
+                                                        ctx.needs_input_grad[0])
+        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None
+
+
+class HashGridFused(HashGridReference):
+    """The reference's parameters, computed by the fused kernel where it applies."""
+
+    def __init__(self, config: HashGridConfig):
+        super().__init__(config)
+        self.dense = [config.level_is_dense(r) for r in self.resolutions]
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if points.device.type != "cpu" or points.dtype != torch.float32 or self.tables.dtype != torch.float32:
+            return super().forward(points)
+        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense)
+
+
+def build() -> None:
+    """``python -m objnerf.train.fused``: compile the extension now (the Makefile does this)."""
+    if not available():
+        sys.exit("fused hash grid: build failed (the plain PyTorch encoding will be used)")
+    print(f"fused hash grid built in {BUILD_DIR}")
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MAX_JOBS", "2")
+    build()
