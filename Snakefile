@@ -1,13 +1,14 @@
 # objnerf workflow: `snakemake --cores all reproduce_all [--config profile=paper]`.
+# The study (experiments, axes, profiles) is read from conf/ by objnerf.workflow.
 include: "workflow/rules/common.smk"
 include: "workflow/rules/render.smk"
-
-NOT_BUILT_YET = "poses, masks, train, report (issues 4-7)"
+include: "workflow/rules/corrupt.smk"
+include: "workflow/rules/train.smk"
+include: "workflow/rules/report.smk"
 
 
 rule reproduce_all:
     input:
-        expand(RESULTS / "datasets" / "single-{object}-r0.6" / "render", object=PROFILE.objects),
-    run:
-        print(f"built: renders {', '.join(map(str, input))}")
-        print(f"not built yet: {NOT_BUILT_YET}")
+        RESULTS / "metrics.csv",
+        rules.report.output,
+    default_target: True

@@ -236,6 +236,13 @@ class BenchApp:
     check_every_s: float = MISSING
 
 
+@dataclass
+class ReportApp:
+    step: str = MISSING  # aggregate | figures
+    study: str = MISSING  # the workflow profile (conf/profile/NAME.yaml) whose runs to report
+    results: str = MISSING
+
+
 GROUP_OPTIONS: dict[str, dict[str, type]] = {
     "scene": {"single": SingleScene, "diorama": DioramaScene},
     "cameras": {"hemisphere": HemisphereCameras, "constrained": ConstrainedCameras},
@@ -247,7 +254,7 @@ GROUP_OPTIONS: dict[str, dict[str, type]] = {
 }
 
 APPS: dict[str, type] = {"render": RenderApp, "poses": PosesApp, "masks": MasksApp,
-                         "train": TrainApp, "bench": BenchApp}
+                         "train": TrainApp, "bench": BenchApp, "report": ReportApp}
 
 
 def register() -> None:

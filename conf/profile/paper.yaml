@@ -1,11 +1,13 @@
-# The paper's study: full axes at 640x480.
+# The paper's study: the full axes of conf/experiment/*.yaml at 640x480 and 2000 steps.
 name: paper
 render:
   width: 640
   height: 480
   samples: 16
   texture_size: 1024
-cameras:
-  n_train: 200
-  n_test: 50
-objects: [cup, laptop, book, bluebell]
+n_test: 50
+train:
+  steps: 2000
+eval:
+  previews: 3
+experiments: {}

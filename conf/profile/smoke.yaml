@@ -1,12 +1,37 @@
-# The default workflow profile: every experiment with reduced axes, resolution and steps, so the
-# whole DAG runs on 2 cores in minutes. Values here override the stage configs in conf/.
+# The default workflow profile: every experiment with reduced axes, image size and steps, so
+# the whole DAG runs from an empty results/ in minutes on 2 cores. Values here are merged over
+# conf/experiment/*.yaml (axes) and the stage configs (render, train).
 name: smoke
 render:
-  width: 160
-  height: 120
-  samples: 4
-  texture_size: 512
-cameras:
-  n_train: 10
-  n_test: 4
-objects: [cup]
+  width: 96
+  height: 72
+  samples: 2
+  texture_size: 256
+n_test: 3
+train:
+  steps: 60
+  rays_per_step: 512
+  samples_per_diagonal: 128
+  occupancy_resolution: 16
+  checkpoint_every: 30
+  field:
+    levels: 8
+    log2_table_size: 14
+    finest_resolution: 256
+eval:
+  previews: 1
+experiments:
+  baseline:
+    objects: [cup]
+    axes: {n_views: [8], depth: [true, false], radius: [0.6, 1.1]}
+  instance_noise:
+    objects: [cup]
+    axes: {target_iou: [0.9, 0.7], n_views: [8], depth: [true, false]}
+  pose_noise:
+    objects: [cup]
+    axes: {sigma_t_cm: [2], sigma_r_deg: [3], n_views: [8], depth: [true], extrinsics: [false, true]}
+  constrained:
+    objects: [cup, laptop]
+    # structure-from-motion needs more than thumbnails: the diorama is rendered larger
+    render: {width: 320, height: 240, samples: 4, texture_size: 1024}
+    axes: {n_views: [30], depth: [true]}

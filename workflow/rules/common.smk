@@ -1,22 +1,27 @@
-# Loads and validates the workflow config: which profile (conf/profile/NAME.yaml) to run.
-# The sweep axes themselves are read from conf/, never repeated here.
+# Loads and validates the workflow config: which profile (conf/profile/NAME.yaml) to run, and
+# from it (objnerf.workflow) every dataset and training run. No axis is written here.
 import sys
 from pathlib import Path
 
-from omegaconf import OmegaConf
+from objnerf import workflow as study
 
 PYTHON = sys.executable
-CONF = Path(workflow.basedir) / "conf"
-PROFILES = sorted(p.stem for p in (CONF / "profile").glob("*.yaml"))
-
 config.setdefault("profile", "smoke")
-if config["profile"] not in PROFILES:
-    raise ValueError(f"config profile={config['profile']!r} is unknown; allowed: {', '.join(PROFILES)}")
-PROFILE = OmegaConf.load(CONF / "profile" / f"{config['profile']}.yaml")
+PROFILE, EXPERIMENTS = study.load_profile(config["profile"])
 RESULTS = Path(config.get("results", "results"))
+RUNS = study.all_runs(EXPERIMENTS)
 
 
-def stage_overrides(section: str) -> list[str]:
-    """The profile's overrides for one stage config group, as Hydra key=value arguments."""
-    values = PROFILE.get(section, {})
-    return [f"{section}.{key}={value}" for key, value in values.items()]
+def run_dirs(experiment=None):
+    return sorted({str(RESULTS / run.run_dir) for run in RUNS if experiment in (None, run.experiment)})
+
+
+def quoted(args):
+    return " ".join(f"'{arg}'" for arg in args)
+
+
+wildcard_constraints:
+    scene=r"[A-Za-z0-9.\-]+",
+    poses=r"[A-Za-z0-9.\-]+",
+    masks=r"[A-Za-z0-9.\-]+",
+    split=r"train|test",

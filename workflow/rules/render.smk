@@ -1,14 +1,18 @@
 # Stage 1: one render per scene and camera rig, shared by every run that uses it.
 
-rule render_single:
+rule render:
     output:
-        directory(RESULTS / "datasets" / "single-{object}-r{radius}" / "render"),
+        directory(RESULTS / "datasets" / "{scene}" / "render"),
     log:
-        RESULTS / "logs" / "render" / "single-{object}-r{radius}.log",
+        RESULTS / "logs" / "render" / "{scene}.log",
     params:
-        overrides=lambda wc: ["scene=single", f"scene.object={wc.object}", "cameras=hemisphere",
-                              f"cameras.radius={wc.radius}", *stage_overrides("render"),
-                              *stage_overrides("cameras")],
-    threads: workflow.cores
+        python=PYTHON,
+        args=lambda wc: quoted(study.render_args(wc.scene, PROFILE, EXPERIMENTS)),
+    threads: 8  # capped to --cores when run locally
+    resources:
+        mem_mb=4000,
+        runtime=120,
+    conda:
+        "../envs/objnerf.yaml"
     shell:
-        "{PYTHON:q} -m objnerf.render out_dir={output:q} {params.overrides} render.threads={threads} 2> {log:q}"
+        "{params.python:q} -m objnerf.render out_dir={output:q} {params.args} render.threads={threads} 2> {log:q}"

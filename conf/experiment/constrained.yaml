@@ -1,0 +1,13 @@
+# Paper Table II: the diorama from a constrained trajectory; masks ideal or from a segmenter,
+# poses ideal or from structure-from-motion, depth on or off; mean +- std over the objects.
+name: constrained
+scene: diorama
+cameras: constrained
+objects: [laptop, book, cup, bluebell]
+poses: [ideal, sfm]
+masks: [ideal, segmenter]
+eval_split: test
+axes:
+  n_views: [100]
+  depth: [true, false]
+  seed: [0]

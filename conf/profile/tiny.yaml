@@ -1,0 +1,35 @@
+# For the test suite: the smallest DAG that still passes through every stage and rule.
+name: tiny
+render:
+  width: 64
+  height: 48
+  samples: 1
+  texture_size: 128
+n_test: 2
+train:
+  steps: 30
+  rays_per_step: 256
+  samples_per_diagonal: 96
+  occupancy_resolution: 16
+  checkpoint_every: 10
+  field:
+    levels: 6
+    log2_table_size: 12
+    finest_resolution: 128
+eval:
+  previews: 1
+experiments:
+  baseline:
+    objects: [cup]
+    axes: {n_views: [4], depth: [true], radius: [0.6]}
+  instance_noise:
+    objects: [cup]
+    axes: {target_iou: [0.8], n_views: [4], depth: [true]}
+  pose_noise:
+    objects: [cup]
+    axes: {sigma_t_cm: [2], sigma_r_deg: [], n_views: [4], depth: [true], extrinsics: [true]}
+  constrained:
+    objects: [laptop]   # the largest object: still visible in 64 x 48 thumbnails
+    poses: [ideal]
+    masks: [segmenter]
+    axes: {n_views: [4], depth: [true]}

@@ -1,0 +1,177 @@
+"""``python -m objnerf.report step=aggregate|figures study=PROFILE results=DIR``.
+
+- ``aggregate``: ``results/metrics.csv``, one row per (experiment, training run): every axis of
+  the run as a column and every metric of its ``metrics.json``;
+- ``figures``: ``results/report/``: ``table2.md`` and ``table2.tex`` (the paper's Table II with
+  its values beside ours), ``baseline.png``, ``instance_noise.png``, ``pose_noise.png`` (the
+  paper's Figs. 7 to 9: mean over objects, error bars one standard deviation) and
+  ``qualitative.png`` (silhouettes against the truth at rising mask noise, the paper's Fig. 1).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from omegaconf import DictConfig
+
+from objnerf import io
+from objnerf.cli import stage_main
+from objnerf.errors import ConfigError, ObjnerfError
+from objnerf import workflow as study
+
+# Paper Table II: (masks, depth, poses) -> (depth MAE cm mean, std, IoU % mean, std)
+PAPER_TABLE2 = {
+    ("ideal", True, "ideal"): (0.5, 0.3, 98, 1.5),
+    ("ideal", True, "sfm"): (0.6, 0.3, 98, 0.6),
+    ("ideal", False, "ideal"): (1.1, 0.3, 98, 0.8),
+    ("ideal", False, "sfm"): (1.4, 0.3, 98, 1.1),
+    ("segmenter", True, "sfm"): (1.2, 0.1, 85, 5.8),
+    ("segmenter", True, "ideal"): (1.3, 0.2, 85, 7.4),
+    ("segmenter", False, "sfm"): (2.3, 0.4, 83, 6.3),
+    ("segmenter", False, "ideal"): (2.3, 0.4, 82, 7.8),
+}
+NAMES = {"ideal": "Ideal", "segmenter": "Segmenter (paper: MaskRCNN)", "sfm": "SfM (paper: ORB-SLAM)"}
+METRICS = ["depth_mae_cm", "iou", "psnr", "n_eval_views", "train_seconds", "steps", "samples_per_second",
+           "pose_rot_err_deg_init", "pose_rot_err_deg_final", "pose_trans_err_cm_init", "pose_trans_err_cm_final"]
+
+
+def aggregate(profile: str, results: Path) -> pd.DataFrame:
+    _, experiments = study.load_profile(profile)
+    rows = []
+    for run in study.all_runs(experiments):
+        metrics_file = results / run.run_dir / "metrics.json"
+        if not metrics_file.exists():
+            raise ObjnerfError(metrics_file, "missing: the run has not finished")
+        metrics = io.read_json(metrics_file)
+        rows.append({"experiment": run.experiment, "object": run.object, "scene": run.scene, "poses": run.poses,
+                     "masks": run.masks, "eval_split": run.split, "n_views": run.n_views, "depth": run.depth,
+                     "extrinsics": run.extrinsics, "seed": run.seed, **dict(run.axes),
+                     **{key: metrics.get(key) for key in METRICS}, "run_dir": run.run_dir})
+    return pd.DataFrame(rows)
+
+
+def mean_std(values: pd.Series) -> str:
+    values = values.dropna()
+    if values.empty:
+        return "n/a"
+    std = values.std(ddof=0) if len(values) > 1 else 0.0
+    return f"{values.mean():.2f} ± {std:.2f}"
+
+
+def table2(frame: pd.DataFrame) -> tuple[str, str]:
+    rows = frame[frame.experiment == "constrained"]
+    header = "| Masks | Depth | Poses | Depth MAE (cm), ours | IoU (%), ours | Depth MAE (cm), paper | IoU (%), paper | objects |"
+    md = [header, "|---|---|---|---|---|---|---|---|"]
+    tex = [r"\begin{tabular}{lllrrrr}", r"\toprule",
+           r"Masks & Depth & Poses & MAE ours & IoU ours & MAE paper & IoU paper \\", r"\midrule"]
+    for (masks, depth, poses), paper in PAPER_TABLE2.items():
+        group = rows[(rows.masks_kind == masks) & (rows.depth == depth) & (rows.poses_kind == poses)]
+        mae, iou = mean_std(group.depth_mae_cm), mean_std(group.iou * 100)
+        paper_mae, paper_iou = f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}"
+        md.append(f"| {NAMES[masks]} | {depth} | {NAMES[poses]} | {mae} | {iou} | {paper_mae} | {paper_iou} | {len(group)} |")
+        tex.append(f"{NAMES[masks]} & {depth} & {NAMES[poses]} & {mae} & {iou} & {paper_mae} & {paper_iou} \\\\".replace("±", r"$\pm$"))
+    tex += [r"\bottomrule", r"\end{tabular}"]
+    note = ("\nOurs: mean ± standard deviation over the objects of each configuration (n/a: not in this profile). "
+            "Paper: Abou-Chakra et al. 2022, Table II.\n")
+    return "\n".join(md) + "\n" + note, "\n".join(tex) + "\n"
+
+
+def _figure(frame: pd.DataFrame, x: str, hue: str, style: str | None, path: Path, title: str, facet: str | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
+    facets = [None] if facet is None else sorted(frame[facet].dropna().unique())
+    fig, axes = plt.subplots(2, len(facets), figsize=(4.5 * len(facets), 6.5), squeeze=False)
+    for column, value in enumerate(facets):
+        part = frame if value is None else frame[frame[facet] == value]
+        for row, metric in enumerate(["depth_mae_cm", "iou"]):
+            ax = axes[row][column]
+            if part.empty:
+                ax.set_visible(False)
+                continue
+            sns.lineplot(data=part, x=x, y=metric, hue=hue, style=style, marker="o", errorbar="sd", ax=ax)
+            ax.set_ylabel("depth MAE (cm)" if metric == "depth_mae_cm" else "IoU")
+            if value is not None and row == 0:
+                ax.set_title(f"{facet} = {value}")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pose_figure(frame: pd.DataFrame, path: Path) -> None:
+    rows = frame[frame.experiment == "pose_noise"].copy()
+    rows["setting"] = ["depth " + ("on" if d else "off") + (", extr" if e else "") for d, e in zip(rows.depth, rows.extrinsics)]
+    translation = rows[rows.sigma_r_deg == 0].assign(noise=lambda d: d.sigma_t_cm, kind="translation (cm)")
+    rotation = rows[rows.sigma_t_cm == 0].assign(noise=lambda d: d.sigma_r_deg, kind="rotation (deg)")
+    _figure(pd.concat([translation, rotation]), "noise", "setting", None, path,
+            "Pose noise (paper Fig. 9), evaluated on the training views", facet="kind")
+
+
+def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
+    """Silhouettes over the truth for one object and view at each mask-noise level."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = frame[frame.experiment == "instance_noise"].sort_values("target_iou", ascending=False)
+    rows = rows[rows.object == rows.object.iloc[0]] if len(rows) else rows
+    panels = []
+    for _, row in rows.iterrows():
+        previews = sorted((results / row.run_dir / "renders").glob("*_silhouette.png"))
+        if previews:
+            panels.append((row, io.read_rgb(previews[0])))
+    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(2.6 * max(1, len(panels)), 2.8), squeeze=False)
+    for ax, (row, image) in zip(axes[0], panels):
+        ax.imshow(image)
+        ax.set_title(f"IoU {row.target_iou:g}, depth {'on' if row.depth else 'off'}", fontsize=8)
+        ax.axis("off")
+    if not panels:
+        axes[0][0].text(0.5, 0.5, "no instance-noise runs", ha="center")
+        axes[0][0].axis("off")
+    fig.suptitle("Rendered silhouette vs truth (white both, red NeRF only, blue truth only)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figures(profile: str, results: Path) -> None:
+    frame = pd.read_csv(results / "metrics.csv")
+    report = results / "report"
+    with io.StagedDir(report, marker="table2.md") as staging:
+        md, tex = table2(frame)
+        (staging.path / "table2.md").write_text(md)
+        (staging.path / "table2.tex").write_text(tex)
+        base = frame[frame.experiment == "baseline"].assign(depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
+        _figure(base, "n_views", "depth_loss", "radius", staging.path / "baseline.png", "Baseline (paper Fig. 7)")
+        noisy = frame[frame.experiment == "instance_noise"].assign(depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
+        _figure(noisy, "target_iou", "depth_loss", "n_views", staging.path / "instance_noise.png", "Instance-mask noise (paper Fig. 8)")
+        pose_figure(frame, staging.path / "pose_noise.png")
+        qualitative(frame, results, staging.path / "qualitative.png")
+
+
+@stage_main("report")
+def main(cfg: DictConfig) -> None:
+    results = Path(cfg.results)
+    if cfg.step == "aggregate":
+        frame = aggregate(cfg.study, results)
+        partial = results / ".metrics.csv.partial"
+        frame.to_csv(partial, index=False)
+        partial.replace(results / "metrics.csv")
+        print(f"wrote {results / 'metrics.csv'}: {len(frame)} rows")
+    elif cfg.step == "figures":
+        figures(cfg.study, results)
+        print(f"wrote {results / 'report'}")
+    else:
+        raise ConfigError("step", f"must be aggregate or figures, got {cfg.step!r}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,215 @@
+"""The study as data: experiments (``conf/experiment``) and profiles (``conf/profile``) expanded
+into the datasets and training runs they need, and the stage arguments of each.
+
+The Snakefile asks this module what to build; the report asks it what was built. Neither
+repeats an axis: they live in ``conf/`` only.
+
+Paths (under the results folder):
+
+- ``datasets/{scene}/render``: one render per scene and camera rig, e.g. ``single-cup-r0.6``
+  or ``diorama-constrained``, with as many training views as the largest view count any run of
+  the profile uses (smaller counts are prefixes);
+- ``datasets/{scene}/poses_{poses}``: ``ideal``, ``noise-t{metres}-r{degrees}-s{seed}`` or
+  ``sfm``; ``datasets/{scene}/poses_{poses}__masks_{masks}``: ``ideal``,
+  ``noise-{iou}-s{seed}`` or ``segmenter``;
+- ``runs/{scene}/poses_{poses}__masks_{masks}/{split}/{object}_v{views}_d{depth}_x{extr}_s{seed}``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+
+
+@dataclass
+class ExperimentAxes:
+    n_views: list[int] = MISSING
+    depth: list[bool] = MISSING
+    seed: list[int] = field(default_factory=lambda: [0])
+    radius: list[float] = field(default_factory=lambda: [0.6])
+    target_iou: list[float] = field(default_factory=lambda: [1.0])
+    sigma_t_cm: list[float] = field(default_factory=lambda: [0.0])
+    sigma_r_deg: list[float] = field(default_factory=lambda: [0.0])
+    extrinsics: list[bool] = field(default_factory=lambda: [False])
+
+
+@dataclass
+class Experiment:
+    name: str = MISSING
+    scene: str = MISSING  # single | diorama
+    cameras: str = MISSING  # hemisphere | constrained
+    objects: list[str] = MISSING
+    poses: list[str] = MISSING  # ideal | noise | sfm
+    masks: list[str] = MISSING  # ideal | noise | segmenter
+    eval_split: str = MISSING
+    axes: ExperimentAxes = field(default_factory=ExperimentAxes)
+    render: Optional[dict[str, Any]] = None  # render.* overrides for this experiment's scenes
+
+
+@dataclass
+class Profile:
+    name: str = MISSING
+    render: dict[str, Any] = field(default_factory=dict)
+    n_test: int = MISSING
+    train: dict[str, Any] = field(default_factory=dict)
+    eval: dict[str, Any] = field(default_factory=dict)
+    experiments: dict[str, Any] = field(default_factory=dict)
+
+
+def profiles() -> list[str]:
+    return sorted(p.stem for p in (CONF / "profile").glob("*.yaml"))
+
+
+def load_profile(name: str) -> tuple[Profile, dict[str, Experiment]]:
+    """The profile and its experiments (each experiment's YAML with the profile's overrides
+    merged over it); unknown keys fail here, before any job runs."""
+    if name not in profiles():
+        raise ValueError(f"profile={name!r} is unknown; allowed: {', '.join(profiles())}")
+    profile: Profile = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Profile),
+                                                           OmegaConf.load(CONF / "profile" / f"{name}.yaml")))
+    experiments = {}
+    for path in sorted((CONF / "experiment").glob("*.yaml")):
+        merged = OmegaConf.merge(OmegaConf.structured(Experiment), OmegaConf.load(path),
+                                 profile.experiments.get(path.stem, {}))
+        experiments[path.stem] = OmegaConf.to_object(merged)
+    unknown = set(profile.experiments) - set(experiments)
+    if unknown:
+        raise ValueError(f"profile {name}: unknown experiments {sorted(unknown)}; known: {sorted(experiments)}")
+    return profile, experiments
+
+
+@dataclass(frozen=True)
+class Run:
+    experiment: str
+    scene: str
+    poses: str
+    masks: str
+    split: str
+    object: str
+    n_views: int
+    depth: bool
+    extrinsics: bool
+    seed: int
+    axes: tuple  # (name, value) pairs of this run's position on its experiment's axes
+
+    @property
+    def dataset(self) -> str:
+        return f"datasets/{self.scene}/poses_{self.poses}__masks_{self.masks}"
+
+    @property
+    def run_dir(self) -> str:
+        return (f"runs/{self.scene}/poses_{self.poses}__masks_{self.masks}/{self.split}/"
+                f"{self.object}_v{self.n_views}_d{int(self.depth)}_x{int(self.extrinsics)}_s{self.seed}")
+
+
+def _number(value: float) -> str:
+    return f"{value:g}"
+
+
+def expand(experiment: Experiment) -> list[Run]:
+    """Every training run of an experiment: the product of its axes, except that the pose
+    experiment varies translation and rotation noise separately (the paper's two panels)."""
+    axes = experiment.axes
+    if experiment.scene == "single":
+        scenes = [(f"single-{obj}-r{_number(r)}", obj, {"radius": r}) for obj in experiment.objects for r in axes.radius]
+    else:
+        scenes = [("diorama-constrained", obj, {}) for obj in experiment.objects]
+    pose_settings: list[tuple[str, str, dict]] = []
+    for kind in experiment.poses:
+        if kind == "noise":
+            settings = [(t, 0.0) for t in axes.sigma_t_cm] + [(0.0, r) for r in axes.sigma_r_deg if r != 0]
+            for sigma_t_cm, sigma_r in dict.fromkeys(settings):
+                for seed in axes.seed:
+                    pose_settings.append((f"noise-t{_number(sigma_t_cm / 100)}-r{_number(sigma_r)}-s{seed}", kind,
+                                          {"sigma_t_cm": sigma_t_cm, "sigma_r_deg": sigma_r}))
+        else:
+            pose_settings.append((kind, kind, {}))
+    mask_settings: list[tuple[str, str, dict]] = []
+    for kind in experiment.masks:
+        if kind == "noise":
+            for iou in axes.target_iou:
+                name = "ideal" if iou >= 1.0 else None
+                for seed in axes.seed:
+                    mask_settings.append((name or f"noise-{_number(iou)}-s{seed}", kind, {"target_iou": iou}))
+        else:
+            mask_settings.append((kind, kind, {}))
+    runs = []
+    for (scene, obj, scene_axes), (poses, pose_kind, pose_axes), (masks, mask_kind, mask_axes), n_views, depth, extr, seed in \
+            itertools.product(scenes, pose_settings, mask_settings, axes.n_views, axes.depth, axes.extrinsics, axes.seed):
+        values = {"poses_kind": pose_kind, "masks_kind": mask_kind, **scene_axes, **pose_axes, **mask_axes}
+        runs.append(Run(experiment.name, scene, poses, masks, experiment.eval_split, obj, n_views, depth, extr, seed,
+                        tuple(sorted(values.items()))))
+    return list(dict.fromkeys(runs))
+
+
+def all_runs(experiments: dict[str, Experiment]) -> list[Run]:
+    return [run for experiment in experiments.values() for run in expand(experiment)]
+
+
+# ----------------------------------------------------------------------------- stage arguments
+
+
+def _flatten(prefix: str, values: dict) -> list[str]:
+    out = []
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out += _flatten(f"{prefix}{key}.", value)
+        else:
+            out.append(f"{prefix}{key}={value}")
+    return out
+
+
+def render_args(scene: str, profile: Profile, experiments: dict[str, Experiment]) -> list[str]:
+    runs = [r for r in all_runs(experiments) if r.scene == scene]
+    if not runs:
+        raise ValueError(f"no run of profile {profile.name} uses scene {scene!r}")
+    n_train = max(r.n_views for r in runs)
+    render = dict(profile.render)
+    for experiment in experiments.values():
+        if any(r.experiment == experiment.name for r in runs) and experiment.render:
+            render.update(experiment.render)
+    match = re.fullmatch(r"single-(?P<object>\w+)-r(?P<radius>[\d.]+)", scene)
+    if match:
+        cameras = ["scene=single", f"scene.object={match['object']}", "cameras=hemisphere", f"cameras.radius={match['radius']}"]
+    elif scene == "diorama-constrained":
+        cameras = ["scene=diorama", "cameras=constrained"]
+    else:
+        raise ValueError(f"unknown scene id {scene!r}")
+    return [*cameras, f"cameras.n_train={n_train}", f"cameras.n_test={profile.n_test}", *_flatten("render.", render)]
+
+
+def poses_args(poses: str) -> list[str]:
+    match = re.fullmatch(r"noise-t(?P<t>[\d.e-]+)-r(?P<r>[\d.e-]+)-s(?P<seed>\d+)", poses)
+    if match:
+        return ["poses=noise", f"poses.sigma_t={match['t']}", f"poses.sigma_r_deg={match['r']}", f"seed={match['seed']}"]
+    if poses in ("ideal", "sfm"):
+        return [f"poses={poses}"]
+    raise ValueError(f"unknown poses id {poses!r}")
+
+
+def masks_args(masks: str) -> list[str]:
+    match = re.fullmatch(r"noise-(?P<iou>[\d.]+)-s(?P<seed>\d+)", masks)
+    if match:
+        return ["masks=noise", f"masks.target_iou={match['iou']}", f"seed={match['seed']}"]
+    if masks in ("ideal", "segmenter"):
+        return [f"masks={masks}"]
+    raise ValueError(f"unknown masks id {masks!r}")
+
+
+RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)")
+
+
+def train_args(split: str, run_name: str, profile: Profile) -> list[str]:
+    match = RUN_NAME.fullmatch(run_name)
+    if not match:
+        raise ValueError(f"unknown run name {run_name!r}")
+    return [f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
+            f"train.optimize_extrinsics={bool(int(match['extr']))}", f"seed={match['seed']}", f"eval.split={split}",
+            *_flatten("train.", profile.train), *_flatten("eval.", profile.eval)]

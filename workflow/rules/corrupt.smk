@@ -1,0 +1,41 @@
+# Stages 2 and 3: the poses and masks training sees. One dataset per noise level and seed,
+# shared by every run that needs it.
+
+rule poses:
+    input:
+        RESULTS / "datasets" / "{scene}" / "render",
+    output:
+        directory(RESULTS / "datasets" / "{scene}" / "poses_{poses}"),
+    log:
+        RESULTS / "logs" / "poses" / "{scene}" / "{poses}.log",
+    params:
+        python=PYTHON,
+        args=lambda wc: quoted(study.poses_args(wc.poses)),
+    threads: 8  # structure-from-motion uses them; capped to --cores locally
+    resources:
+        mem_mb=4000,
+        runtime=30,
+    conda:
+        "../envs/objnerf.yaml"
+    shell:
+        "{params.python:q} -m objnerf.poses in_dir={input:q} out_dir={output:q} {params.args} 2> {log:q}"
+
+
+rule masks:
+    input:
+        RESULTS / "datasets" / "{scene}" / "poses_{poses}",
+    output:
+        directory(RESULTS / "datasets" / "{scene}" / "poses_{poses}__masks_{masks}"),
+    log:
+        RESULTS / "logs" / "masks" / "{scene}" / "{poses}__{masks}.log",
+    params:
+        python=PYTHON,
+        args=lambda wc: quoted(study.masks_args(wc.masks)),
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=30,
+    conda:
+        "../envs/objnerf.yaml"
+    shell:
+        "{params.python:q} -m objnerf.masks in_dir={input:q} out_dir={output:q} {params.args} 2> {log:q}"

@@ -1,0 +1,21 @@
+# Stage 4: one NeRF per object and configuration, then its evaluation.
+
+rule train:
+    input:
+        RESULTS / "datasets" / "{scene}" / "poses_{poses}__masks_{masks}",
+    output:
+        directory(RESULTS / "runs" / "{scene}" / "poses_{poses}__masks_{masks}" / "{split}" / "{run}"),
+    log:
+        RESULTS / "logs" / "train" / "{scene}" / "{poses}__{masks}" / "{split}" / "{run}.log",
+    params:
+        python=PYTHON,
+        args=lambda wc: quoted(study.train_args(wc.split, wc.run, PROFILE)),
+    threads: 1
+    resources:
+        mem_mb=6000,
+        runtime=240,
+        gpu=1,
+    conda:
+        "../envs/objnerf.yaml"
+    shell:
+        "{params.python:q} -m objnerf.train data={input:q} out_dir={output:q} {params.args} 2> {log:q}"
