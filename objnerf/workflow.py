@@ -61,6 +61,7 @@ class Profile:
     train: dict[str, Any] = field(default_factory=dict)
     eval: dict[str, Any] = field(default_factory=dict)
     experiments: dict[str, Any] = field(default_factory=dict)
+    only: Optional[list[str]] = None  # run just these experiments (default: all of conf/experiment)
 
 
 def profiles() -> list[str]:
@@ -79,9 +80,11 @@ def load_profile(name: str) -> tuple[Profile, dict[str, Experiment]]:
         merged = OmegaConf.merge(OmegaConf.structured(Experiment), OmegaConf.load(path),
                                  profile.experiments.get(path.stem, {}))
         experiments[path.stem] = OmegaConf.to_object(merged)
-    unknown = set(profile.experiments) - set(experiments)
+    unknown = (set(profile.experiments) | set(profile.only or [])) - set(experiments)
     if unknown:
         raise ValueError(f"profile {name}: unknown experiments {sorted(unknown)}; known: {sorted(experiments)}")
+    if profile.only is not None:
+        experiments = {key: value for key, value in experiments.items() if key in profile.only}
     return profile, experiments
 
 

@@ -9,11 +9,11 @@ render:
   texture_size: 256
 n_test: 3
 train:
-  steps: 60
-  rays_per_step: 512
+  steps: 300
+  rays_per_step: 1024
   samples_per_diagonal: 128
   occupancy_resolution: 16
-  checkpoint_every: 30
+  checkpoint_every: 100
   field:
     levels: 8
     log2_table_size: 14

@@ -24,6 +24,8 @@ from objnerf.poses.metrics import align_poses
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])  # COLMAP cameras look down +Z with +Y down
 ALIGNMENT_INLIER_FRACTION = 0.05  # inlier threshold: this fraction of the trajectory's extent
+MAPPING_ATTEMPTS = 3
+GOOD_REGISTRATION = 0.8  # a model with this fraction of the images registered is kept at once
 
 
 @dataclass
@@ -67,17 +69,26 @@ def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
         else:
             _orb_features_and_matches(pycolmap, database, image_dir, names, dataset.intrinsics, cfg, matcher)
         keypoints = _mean_keypoints(pycolmap, database)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = colmap_threads(cfg.threads)
-        options.ba_refine_focal_length = False
-        options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = False
-        options.multiple_models = False
-        options.random_seed = 0
-        # No progress bar here: passing pycolmap 4.2.1 a next_image_callback (even one that only
-        # updates a bar) made the small reconstructions of our tests fail (seen here: ATE from
-        # 0.7 cm to 37 cm on the same 8 images). COLMAP's own log lines show the progress.
-        models = pycolmap.incremental_mapping(database, image_dir, work / "sparse", options)
+        models = {}
+        for attempt in range(MAPPING_ATTEMPTS):
+            # COLMAP's multi-threaded mapping is not deterministic and, rarely, starts from a bad
+            # pair and registers almost nothing (seen here: 2 of 30 images, then 30 of 30 on the
+            # same database). A fresh seed is cheap next to feature extraction and matching.
+            options = pycolmap.IncrementalPipelineOptions()
+            options.num_threads = colmap_threads(cfg.threads)
+            options.ba_refine_focal_length = False
+            options.ba_refine_principal_point = False
+            options.ba_refine_extra_params = False
+            options.multiple_models = False
+            options.random_seed = attempt
+            # No progress bar here: passing pycolmap 4.2.1 a next_image_callback (even one that
+            # only updates a bar) made the small reconstructions of our tests fail (seen here:
+            # ATE from 0.7 cm to 37 cm on the same 8 images). COLMAP's log lines show progress.
+            found = pycolmap.incremental_mapping(database, image_dir, work / f"sparse-{attempt}", options)
+            if found and (not models or _registered(found) > _registered(models)):
+                models = found
+            if models and _registered(models) >= GOOD_REGISTRATION * len(names):
+                break
     if not models:
         raise ObjnerfError("in_dir", f"structure-from-motion built no model from {len(frames)} training images "
                            f"({keypoints:.0f} keypoints per image): too little texture or overlap")
@@ -103,6 +114,10 @@ def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
     return SfmResult(poses=dict(zip(names_registered, aligned)), n_images=len(frames),
                      alignment_inliers=int(inliers.sum()), seconds=time.perf_counter() - start,
                      keypoints_per_image=keypoints)
+
+
+def _registered(models: dict) -> int:
+    return max(model.num_reg_images() for model in models.values())
 
 
 def _reader_options(pycolmap, intrinsics: Intrinsics):

@@ -1,0 +1,22 @@
+# The measurements quoted in the README (issue 5's acceptance, scaled to fit 2 CPU cores):
+# ideal data, 100 training views at radius 0.6, depth on and off, for each object; and 2 cm /
+# 3 degree pose noise with and without extrinsics optimisation, for the cup.
+name: measure
+only: [baseline, pose_noise]
+render:
+  width: 320
+  height: 240
+  samples: 8
+  texture_size: 1024
+n_test: 10
+train:
+  steps: 400
+  rays_per_step: 2048
+eval:
+  previews: 2
+experiments:
+  baseline:
+    axes: {n_views: [100], depth: [true, false], radius: [0.6]}
+  pose_noise:
+    objects: [cup]
+    axes: {sigma_t_cm: [2], sigma_r_deg: [3], n_views: [100], depth: [true], extrinsics: [false, true]}
