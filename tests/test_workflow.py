@@ -90,3 +90,25 @@ def test_slurm_profile_dry_run():
     result = snakemake("-n", "--profile", "workflow/profiles/slurm", "reproduce_all", "--config", "profile=paper")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "train" in result.stdout and "578" in result.stdout  # the whole paper study
+
+
+def test_hydra_sweeps_can_go_to_slurm():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from objnerf import config
+    from objnerf.cli import CONF_DIR
+
+    config.register()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+        cfg = compose("train", ["data=d", "object=cup", "out_dir=r", "hydra/launcher=objnerf_slurm"], return_hydra_config=True)
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher") and cfg.hydra.launcher.gpus_per_node == 1
+
+
+def test_a_stage_sweeps_with_multirun(tiny_dataset: Path, tmp_path: Path):
+    result = subprocess.run([sys.executable, "-m", "objnerf.poses", "-m", f"in_dir={tiny_dataset}",
+                             f"out_dir={tmp_path}/noise_" + "${poses.sigma_t}", "poses=noise", "poses.sigma_t=0.01,0.02",
+                             f"hydra.sweep.dir={tmp_path}/sweep"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "noise_0.01" / "transforms.json").exists() and (tmp_path / "noise_0.02" / "transforms.json").exists()

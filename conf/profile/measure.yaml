@@ -10,8 +10,8 @@ render:
   texture_size: 1024
 n_test: 10
 train:
-  steps: 400
-  rays_per_step: 2048
+  steps: 300
+  rays_per_step: 1024
 eval:
   previews: 2
 experiments:

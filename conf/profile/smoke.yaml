@@ -25,8 +25,8 @@ experiments:
     objects: [cup]
     axes: {n_views: [8], depth: [true, false], radius: [0.6, 1.1]}
   instance_noise:
-    objects: [cup]
-    axes: {target_iou: [0.9, 0.7], n_views: [8], depth: [true, false]}
+    objects: [laptop]  # the cup is under the noise generator's 200 visible pixels in thumbnails
+    axes: {target_iou: [1.0, 0.8], n_views: [8], depth: [true, false]}
   pose_noise:
     objects: [cup]
     axes: {sigma_t_cm: [2], sigma_r_deg: [3], n_views: [8], depth: [true], extrinsics: [false, true]}

@@ -114,6 +114,15 @@ def pose_figure(frame: pd.DataFrame, path: Path) -> None:
             "Pose noise (paper Fig. 9), evaluated on the training views", facet="kind")
 
 
+def crop_to_content(image: np.ndarray, margin: float = 0.3) -> np.ndarray:
+    """The part of a silhouette preview around its non-black pixels, with a margin."""
+    rows, cols = np.nonzero(image.any(axis=2))
+    if len(rows) == 0:
+        return image
+    pad = int(margin * max(rows.max() - rows.min(), cols.max() - cols.min())) + 2
+    return image[max(rows.min() - pad, 0):rows.max() + pad + 1, max(cols.min() - pad, 0):cols.max() + pad + 1]
+
+
 def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
     """Silhouettes over the truth for one object and view at each mask-noise level."""
     import matplotlib
@@ -127,7 +136,7 @@ def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
     for _, row in rows.iterrows():
         previews = sorted((results / row.run_dir / "renders").glob("*_silhouette.png"))
         if previews:
-            panels.append((row, io.read_rgb(previews[0])))
+            panels.append((row, crop_to_content(io.read_rgb(previews[0]))))
     fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(2.6 * max(1, len(panels)), 2.8), squeeze=False)
     for ax, (row, image) in zip(axes[0], panels):
         ax.imshow(image)
