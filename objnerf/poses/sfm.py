@@ -25,6 +25,7 @@ from objnerf.poses.metrics import align_poses
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])  # COLMAP cameras look down +Z with +Y down
 ALIGNMENT_INLIER_FRACTION = 0.05  # inlier threshold: this fraction of the trajectory's extent
 MAPPING_ATTEMPTS = 3
+ORB_RATIO = 0.8
 GOOD_REGISTRATION = 0.8  # a model with this fraction of the images registered is kept at once
 
 
@@ -79,6 +80,14 @@ def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
             options.ba_refine_focal_length = False
             options.ba_refine_principal_point = False
             options.ba_refine_extra_params = False
+            # the intrinsics are known: registering an image must not re-estimate them either
+            options.mapper.abs_pose_refine_focal_length = False
+            options.mapper.abs_pose_refine_extra_params = False
+            # COLMAP's default initial pair needs 16 degrees of triangulation angle; a robot's
+            # sweep of few, small images (our tests: 30 at 320x240) has no such pair with 100
+            # inliers, and the relaxed fallback picked a bad one (seen here: 2 of 30 registered
+            # at 16 degrees, 30 of 30 at 8)
+            options.mapper.init_min_tri_angle = 8.0
             options.multiple_models = False
             options.random_seed = attempt
             # No progress bar here: passing pycolmap 4.2.1 a next_image_callback (even one that
@@ -182,12 +191,15 @@ def _orb_features_and_matches(pycolmap, database: Path, image_dir: Path, names: 
         db.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.UNDEFINED, described))
         image_ids.append(image.image_id)
         descriptors.append(described)
-    brute_force = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+    brute_force = cv2.BFMatcher(cv2.NORM_HAMMING)
     pair_lines = []
     for i, j in _pairs(len(image_ids), matcher, cfg.sequential_overlap):
         if len(descriptors[i]) == 0 or len(descriptors[j]) == 0:
             continue
-        found = [m for m in brute_force.match(descriptors[i], descriptors[j]) if m.distance < 64]
+        # Lowe's ratio test: cross-checked nearest neighbours alone let through enough repeated-
+        # texture matches to register images in the wrong place (seen here: ATE 74 cm)
+        candidates = brute_force.knnMatch(descriptors[i], descriptors[j], k=2)
+        found = [pair[0] for pair in candidates if len(pair) == 2 and pair[0].distance < ORB_RATIO * pair[1].distance]
         if found:
             db.write_matches(image_ids[i], image_ids[j], np.array([[m.queryIdx, m.trainIdx] for m in found], np.uint32))
             pair_lines.append(f"{names[i]} {names[j]}")
