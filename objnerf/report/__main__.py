@@ -85,6 +85,9 @@ def _figure(frame: pd.DataFrame, x: str, hue: str, style: str | None, path: Path
     import matplotlib.pyplot as plt
     import seaborn as sns
 
+    if frame.empty:
+        _placeholder(path, f"{title}: no runs of this experiment in this profile")
+        return
     facets = [None] if facet is None else sorted(frame[facet].dropna().unique())
     fig, axes = plt.subplots(2, len(facets), figsize=(4.5 * len(facets), 6.5), squeeze=False)
     for column, value in enumerate(facets):
@@ -105,8 +108,25 @@ def _figure(frame: pd.DataFrame, x: str, hue: str, style: str | None, path: Path
     plt.close(fig)
 
 
+def _placeholder(path: Path, text: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 1.5))
+    ax.text(0.5, 0.5, text, ha="center", va="center")
+    ax.axis("off")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def pose_figure(frame: pd.DataFrame, path: Path) -> None:
     rows = frame[frame.experiment == "pose_noise"].copy()
+    if rows.empty:
+        _placeholder(path, "Pose noise: no runs of this experiment in this profile")
+        return
     rows["setting"] = ["depth " + ("on" if d else "off") + (", extr" if e else "") for d, e in zip(rows.depth, rows.extrinsics)]
     translation = rows[rows.sigma_r_deg == 0].assign(noise=lambda d: d.sigma_t_cm, kind="translation (cm)")
     rotation = rows[rows.sigma_t_cm == 0].assign(noise=lambda d: d.sigma_r_deg, kind="rotation (deg)")
@@ -130,8 +150,12 @@ def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = frame[frame.experiment == "instance_noise"].sort_values("target_iou", ascending=False)
-    rows = rows[rows.object == rows.object.iloc[0]] if len(rows) else rows
+    rows = frame[frame.experiment == "instance_noise"]
+    if rows.empty:
+        _placeholder(path, "Instance noise: no runs of this experiment in this profile")
+        return
+    rows = rows.sort_values("target_iou", ascending=False)
+    rows = rows[rows.object == rows.object.iloc[0]]
     panels = []
     for _, row in rows.iterrows():
         previews = sorted((results / row.run_dir / "renders").glob("*_silhouette.png"))
@@ -142,9 +166,6 @@ def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
         ax.imshow(image)
         ax.set_title(f"IoU {row.target_iou:g}, depth {'on' if row.depth else 'off'}", fontsize=8)
         ax.axis("off")
-    if not panels:
-        axes[0][0].text(0.5, 0.5, "no instance-noise runs", ha="center")
-        axes[0][0].axis("off")
     fig.suptitle("Rendered silhouette vs truth (white both, red NeRF only, blue truth only)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
