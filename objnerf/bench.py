@@ -27,7 +27,7 @@ from omegaconf import DictConfig
 
 from objnerf import io
 from objnerf.cli import compose, stage_main
-from objnerf.train.encoding import HashGridConfig, HashGridReference
+from objnerf.train.encoding import HashGridConfig
 from objnerf.train.field import make_encoding
 
 ENCODING_POINTS = 262144
