@@ -216,7 +216,7 @@ def test_fused_encoding_matches_the_reference():
     (out_fast * upstream).sum().backward()
 
     def relative(a, b):
-        return float((a - b).norm() / b.norm())
+        return float(((a - b).norm() / b.norm()).detach())
 
     assert relative(out_fast, out_ref) <= 1e-5
     assert relative(fast.tables.grad, reference.tables.grad) <= 1e-5
