@@ -63,3 +63,18 @@ def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
 def plain(cfg: DictConfig) -> dict[str, Any]:
     """A resolved config as plain containers (for JSON provenance and metrics)."""
     return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]
+
+
+def flatten(config: dict, prefix: str = "") -> dict:
+    """Nested config containers as one level of dotted keys.
+
+    >>> flatten({"train": {"steps": 2, "field": {"levels": 16}}})
+    {'train.steps': 2, 'train.field.levels': 16}
+    """
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            flat.update(flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat

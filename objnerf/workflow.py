@@ -25,6 +25,8 @@ from typing import Any, Optional
 
 from omegaconf import MISSING, OmegaConf
 
+from objnerf.cli import flatten
+
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
 
@@ -159,14 +161,9 @@ def all_runs(experiments: dict[str, Experiment]) -> list[Run]:
 # ----------------------------------------------------------------------------- stage arguments
 
 
-def _flatten(prefix: str, values: dict) -> list[str]:
-    out = []
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out += _flatten(f"{prefix}{key}.", value)
-        else:
-            out.append(f"{prefix}{key}={value}")
-    return out
+def _overrides(prefix: str, values: dict) -> list[str]:
+    """Hydra ``key=value`` arguments for a (nested) block of a profile."""
+    return [f"{key}={value}" for key, value in flatten(values, prefix).items()]
 
 
 def render_args(scene: str, profile: Profile, experiments: dict[str, Experiment]) -> list[str]:
@@ -185,7 +182,7 @@ def render_args(scene: str, profile: Profile, experiments: dict[str, Experiment]
         cameras = ["scene=diorama", "cameras=constrained"]
     else:
         raise ValueError(f"unknown scene id {scene!r}")
-    return [*cameras, f"cameras.n_train={n_train}", f"cameras.n_test={profile.n_test}", *_flatten("render.", render)]
+    return [*cameras, f"cameras.n_train={n_train}", f"cameras.n_test={profile.n_test}", *_overrides("render.", render)]
 
 
 def poses_args(poses: str) -> list[str]:
@@ -215,4 +212,4 @@ def train_args(split: str, run_name: str, profile: Profile) -> list[str]:
         raise ValueError(f"unknown run name {run_name!r}")
     return [f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
             f"train.optimize_extrinsics={bool(int(match['extr']))}", f"seed={match['seed']}", f"eval.split={split}",
-            *_flatten("train.", profile.train), *_flatten("eval.", profile.eval)]
+            *_overrides("train.", profile.train), *_overrides("eval.", profile.eval)]

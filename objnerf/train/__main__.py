@@ -30,10 +30,10 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from objnerf import io
-from objnerf.cli import plain, stage_main
+from objnerf.cli import flatten, plain, stage_main
 from objnerf.dataset import Dataset, Frame, SceneObject, load_dataset
 from objnerf.errors import ConfigError
-from objnerf.poses.metrics import rotation_errors_deg, translation_errors
+from objnerf.poses.metrics import pose_error_summary
 from objnerf.train.data import PixelPool, build_pool
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.evaluate import pooled_metrics, render_view, score_view, write_previews
@@ -204,10 +204,6 @@ def save_checkpoint(path: Path, trainer: Trainer, key: str) -> None:
     os.replace(partial, path)
 
 
-def pose_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    return float(rotation_errors_deg(poses, truth).mean()), float(translation_errors(poses, truth).mean() * 100)
-
-
 def evaluate(cfg: DictConfig, trainer: Trainer, staging: Path) -> dict:
     setup = trainer.setup
     # in float64, so that poses which were not optimised come back exactly as they went in
@@ -231,22 +227,11 @@ def evaluate(cfg: DictConfig, trainer: Trainer, staging: Path) -> dict:
             write_previews(renders, frame.name, view, true_mask)
     metrics = pooled_metrics(scores)
     truth = np.stack([f.gt_transform_matrix for f in setup.train_frames])
-    rot_init, trans_init = pose_errors(initial, truth)
-    rot_final, trans_final = pose_errors(final_poses, truth)
-    metrics.update({"pose_rot_err_deg_init": rot_init, "pose_rot_err_deg_final": rot_final,
-                    "pose_trans_err_cm_init": trans_init, "pose_trans_err_cm_final": trans_final})
+    for when, poses in (("init", initial), ("final", final_poses)):
+        errors = pose_error_summary(poses, truth)
+        metrics[f"pose_rot_err_deg_{when}"] = errors["rot_err_deg_mean"]
+        metrics[f"pose_trans_err_cm_{when}"] = errors["trans_err_cm_mean"]
     return metrics
-
-
-def flatten(config: dict, prefix: str = "") -> dict:
-    flat = {}
-    for key, value in config.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            flat.update(flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
 
 
 def train_and_evaluate(cfg: DictConfig) -> Path:

@@ -36,8 +36,8 @@ class PixelPool:
                          counts=self.counts)
 
 
-def frame_regions(dataset: Dataset, frame: Frame, target: SceneObject) -> tuple[np.ndarray, np.ndarray]:
-    """Region of every pixel of ``frame`` for ``target`` (H x W uint8) and its instance map."""
+def frame_regions(dataset: Dataset, frame: Frame, target: SceneObject) -> np.ndarray:
+    """Region of every pixel of ``frame`` for ``target`` (H x W uint8)."""
     intr = dataset.intrinsics
     ids = io.read_instances(frame.instance_path).astype(np.int64)
     v, u = torch.meshgrid(torch.arange(intr.h, dtype=torch.float64), torch.arange(intr.w, dtype=torch.float64), indexing="ij")
@@ -45,14 +45,14 @@ def frame_regions(dataset: Dataset, frame: Frame, target: SceneObject) -> tuple[
     origins, directions, _ = world_rays(torch.from_numpy(frame.transform_matrix), dirs)
     t_near = {obj.id: intersect_aabb(origins, directions, torch.from_numpy(obj.aabb))[0] for obj in dataset.objects}
     regions = assign_regions(torch.from_numpy(ids.reshape(-1)), target.id, t_near[target.id], t_near)
-    return regions.reshape(intr.h, intr.w).numpy(), ids
+    return regions.reshape(intr.h, intr.w).numpy()
 
 
 def build_pool(dataset: Dataset, frames: list[Frame], target: SceneObject) -> PixelPool:
     cameras, us, vs, rgbs, depths, positives = [], [], [], [], [], []
     counts = {"positive": 0, "negative": 0, "masked": 0, "misses": 0}
     for index, frame in enumerate(frames):
-        regions, _ = frame_regions(dataset, frame, target)
+        regions = frame_regions(dataset, frame, target)
         for name, code in (("positive", 0), ("negative", 1), ("masked", 2), ("misses", 3)):
             counts[name] += int((regions == code).sum())
         keep_v, keep_u = np.nonzero((regions == POSITIVE) | (regions == NEGATIVE))
