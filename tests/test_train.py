@@ -193,11 +193,14 @@ def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, k
     assert not (tmp_path / "run").exists()
 
 
-def test_fused_encoding_matches_the_reference():
+@pytest.mark.parametrize("features, random_points", [(2, 5000), (2, 3), (1, 700), (4, 700)])
+def test_fused_encoding_matches_the_reference(features: int, random_points: int):
+    """F = 2 runs the unrolled kernel, other F the generic one; 3 points is fewer than the
+    kernel's prefetch distance."""
     from objnerf.train import fused
 
     assert fused.available(), "the fused extension must build here (make builds it at install time)"
-    config = HashGridConfig(levels=8, log2_table_size=12, features_per_level=2, base_resolution=4, finest_resolution=256)
+    config = HashGridConfig(levels=8, log2_table_size=12, features_per_level=features, base_resolution=4, finest_resolution=256)
     dense = [config.level_is_dense(r) for r in config.resolutions()]
     assert any(dense) and not all(dense)
     reference = HashGridReference(config)
@@ -206,7 +209,7 @@ def test_fused_encoding_matches_the_reference():
         reference.tables.uniform_(-1, 1)
         fast.tables.copy_(reference.tables)
     rng = np.random.default_rng(3)
-    points = np.concatenate([rng.random((5000, 3)), np.eye(3), np.ones((1, 3)), np.zeros((1, 3)),
+    points = np.concatenate([rng.random((random_points, 3)), np.eye(3), np.ones((1, 3)), np.zeros((1, 3)),
                              np.array([[k / 64, (k % 7) / 8, 1.0] for k in range(65)])]).astype(np.float32)
     p_ref = torch.from_numpy(points).requires_grad_(True)
     p_fast = torch.from_numpy(points.copy()).requires_grad_(True)

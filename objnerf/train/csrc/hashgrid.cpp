@@ -4,142 +4,203 @@
 // cell is clamp(floor(x N), 0, N - 1), its 8 corners index the level's table directly
 // (dense levels) or through the spatial hash, and the features are blended trilinearly.
 //
-// Threads split the *levels*, not the points: each level has its own table and its own slice of
-// the output, so the backward pass scatters gradients without atomics (measured here:
-// faster backward than a point-parallel loop with atomic adds, 2.4x), and a thread keeps one level's
-// table in cache while every point visits it.
+// What made it fast here (measured on 2 cores, see the README):
+// - Threads split the *levels*: each level has its own table, so the backward scatters
+//   gradients without atomics (2.4x faster than point-parallel atomic adds), and a thread works
+//   in one table at a time.
+// - Both passes work in level-major order (L x N x F): the forward writes it and transposes once
+//   at the end, the backward transposes the upstream gradient first. Writing N x (L F) rows
+//   level by level made both threads write into the same cache lines (2.5x slower forward).
+// - Corners are prefetched a few points ahead (for_each_cell).
+// - Indices are computed in 32 bits: T is a power of two no larger than 2^24, and the low 32
+//   bits of a product depend only on the low 32 bits of its factors, so (h mod T) is exact.
 #include <torch/extension.h>
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace {
 
-constexpr uint64_t PRIME_Y = 2654435761ULL;
-constexpr uint64_t PRIME_Z = 805459861ULL;
+constexpr uint32_t PRIME_Y = 2654435761u;
+constexpr uint32_t PRIME_Z = 805459861u;
 
-struct Cell {
-  int64_t index[8];
-  float weight[8];
-  float frac[3];
-  float one_minus[3];
+struct Level {
+  uint32_t resolution;
+  bool dense;
 };
 
-inline void locate(const float* x, int64_t resolution, int64_t table_size, bool dense, Cell& cell) {
-  int64_t base[3];
+struct Cell {
+  uint32_t index[8];
+  float weight[8];
+  float frac[3];
+};
+
+inline void locate(const float* x, const Level& level, uint32_t table_mask, Cell& cell) {
+  uint32_t base[3];
+  const float top = static_cast<float>(level.resolution - 1);
   for (int a = 0; a < 3; ++a) {
-    const float scaled = x[a] * static_cast<float>(resolution);
-    float lower = std::floor(scaled);
-    lower = std::min(std::max(lower, 0.0f), static_cast<float>(resolution - 1));
-    base[a] = static_cast<int64_t>(lower);
+    const float scaled = x[a] * static_cast<float>(level.resolution);
+    const float lower = std::min(std::max(std::floor(scaled), 0.0f), top);
+    base[a] = static_cast<uint32_t>(lower);
     cell.frac[a] = scaled - lower;
-    cell.one_minus[a] = 1.0f - cell.frac[a];
   }
-  const int64_t side = resolution + 1;
+  const uint32_t side = level.resolution + 1;
   for (int c = 0; c < 8; ++c) {
-    const int64_t i = base[0] + (c & 1), j = base[1] + ((c >> 1) & 1), k = base[2] + ((c >> 2) & 1);
-    if (dense) {
-      cell.index[c] = i + side * (j + side * k);
-    } else {
-      const uint64_t h = static_cast<uint64_t>(i) ^ (static_cast<uint64_t>(j) * PRIME_Y) ^ (static_cast<uint64_t>(k) * PRIME_Z);
-      cell.index[c] = static_cast<int64_t>(h % static_cast<uint64_t>(table_size));
-    }
-    const float wx = (c & 1) ? cell.frac[0] : cell.one_minus[0];
-    const float wy = ((c >> 1) & 1) ? cell.frac[1] : cell.one_minus[1];
-    const float wz = ((c >> 2) & 1) ? cell.frac[2] : cell.one_minus[2];
+    const uint32_t i = base[0] + (c & 1), j = base[1] + ((c >> 1) & 1), k = base[2] + ((c >> 2) & 1);
+    cell.index[c] = level.dense ? i + side * (j + side * k) : (i ^ (j * PRIME_Y) ^ (k * PRIME_Z)) & table_mask;
+    const float wx = (c & 1) ? cell.frac[0] : 1.0f - cell.frac[0];
+    const float wy = ((c >> 1) & 1) ? cell.frac[1] : 1.0f - cell.frac[1];
+    const float wz = ((c >> 2) & 1) ? cell.frac[2] : 1.0f - cell.frac[2];
     cell.weight[c] = (wx * wy) * wz;
   }
 }
 
-void check_inputs(const torch::Tensor& points, const torch::Tensor& tables) {
+std::vector<Level> make_levels(const std::vector<int64_t>& resolutions, const std::vector<bool>& dense) {
+  TORCH_CHECK(resolutions.size() == dense.size(), "one dense flag per level");
+  std::vector<Level> levels;
+  for (size_t l = 0; l < resolutions.size(); ++l) levels.push_back({static_cast<uint32_t>(resolutions[l]), dense[l]});
+  return levels;
+}
+
+void check_inputs(const torch::Tensor& points, const torch::Tensor& tables, size_t n_levels) {
   TORCH_CHECK(points.device().is_cpu() && tables.device().is_cpu(), "fused hash grid: CPU tensors only");
   TORCH_CHECK(points.scalar_type() == torch::kFloat32 && tables.scalar_type() == torch::kFloat32, "fused hash grid: float32 only");
   TORCH_CHECK(points.dim() == 2 && points.size(1) == 3 && points.is_contiguous(), "points must be contiguous N x 3");
   TORCH_CHECK(tables.dim() == 3 && tables.is_contiguous(), "tables must be contiguous L x T x F");
+  TORCH_CHECK(static_cast<size_t>(tables.size(0)) == n_levels, "one resolution per table");
+  const int64_t t = tables.size(1);
+  TORCH_CHECK(t > 0 && t <= (int64_t{1} << 24) && (t & (t - 1)) == 0, "the table size must be a power of two, at most 2^24");
+}
+
+// Calls visit(p, cell) for every point p in order, having located point p + AHEAD already and
+// prefetched its corners' entries of `prefetch_base` (rows of f floats): the tables are far
+// larger than L2, and fetching ahead hides most of the latency (1.4x on the forward here).
+constexpr int64_t AHEAD = 8;
+
+template <typename Visit>
+void for_each_cell(const float* x, int64_t n, const Level& level, uint32_t mask, const float* prefetch_base,
+                   int64_t f, Visit&& visit) {
+  Cell ring[AHEAD];
+  for (int64_t p = 0; p < std::min(AHEAD, n); ++p) locate(x + 3 * p, level, mask, ring[p]);
+  for (int64_t p = 0; p < n; ++p) {
+    const Cell cell = ring[p % AHEAD];
+    if (p + AHEAD < n) {
+      Cell& next = ring[p % AHEAD];
+      locate(x + 3 * (p + AHEAD), level, mask, next);
+      // corners c and c + 1 differ in x only, which the hash keeps in neighbouring entries
+      for (int c = 0; c < 8; c += 2) __builtin_prefetch(prefetch_base + static_cast<int64_t>(next.index[c]) * f);
+    }
+    visit(p, cell);
+  }
+}
+
+// F is a template parameter so that the common F = 2 unrolls; F = 0 means "read it at run time".
+// Writes y as L x N x F (level-major: one contiguous stream per thread).
+template <int F>
+void forward_impl(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
+                  int64_t table_size, int64_t f_runtime) {
+  const int64_t f = F > 0 ? F : f_runtime;
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int64_t l = 0; l < n_levels; ++l) {
+    const float* level_table = table + l * table_size * f;
+    float* out = y + l * n * f;
+    for_each_cell(x, n, levels[l], mask, level_table, f, [&](int64_t p, const Cell& cell) {
+      float* target = out + p * f;
+      for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
+      for (int c = 0; c < 8; ++c) {
+        const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
+        for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
+      }
+    });
+  }
+}
+
+// g_level_major: the upstream gradient as L x N x F.
+template <int F>
+void backward_impl(const float* x, const float* g_level_major, const float* table, float* grad_table, float* grad_points_by_level,
+                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime) {
+  const int64_t f = F > 0 ? F : f_runtime;
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int64_t l = 0; l < n_levels; ++l) {
+    float* level_grad = grad_table + l * table_size * f;
+    std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
+    const float* level_table = table + l * table_size * f;
+    const float* upstream_level = g_level_major + l * n * f;
+    float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
+    const float resolution = static_cast<float>(levels[l].resolution);
+    for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
+      const float* upstream = upstream_level + p * f;
+      for (int c = 0; c < 8; ++c) {
+        float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * f;
+        for (int64_t k = 0; k < f; ++k) entry[k] += cell.weight[c] * upstream[k];
+      }
+      if (gp == nullptr) return;
+      // d/dx_a sum_c w_c <f_c, g> with dw_c/dfrac_a = (+-1) prod_{b != a} w_b and dfrac_a/dx_a = N
+      float dot[8];
+      for (int c = 0; c < 8; ++c) {
+        const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
+        dot[c] = 0.0f;
+        for (int64_t k = 0; k < f; ++k) dot[c] += entry[k] * upstream[k];
+      }
+      for (int a = 0; a < 3; ++a) {
+        float total = 0.0f;
+        for (int c = 0; c < 8; ++c) {
+          float partial = ((c >> a) & 1) ? 1.0f : -1.0f;
+          for (int b = 0; b < 3; ++b) {
+            if (b != a) partial *= ((c >> b) & 1) ? cell.frac[b] : 1.0f - cell.frac[b];
+          }
+          total += partial * dot[c];
+        }
+        gp[3 * p + a] = total * resolution;
+      }
+    });
+  }
 }
 
 }  // namespace
 
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
                                std::vector<bool> dense) {
-  check_inputs(points, tables);
-  const int64_t n = points.size(0), levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
-  auto out = torch::empty({n, levels * f}, points.options());
-  const float* x = points.data_ptr<float>();
-  const float* table = tables.data_ptr<float>();
-  float* y = out.data_ptr<float>();
-#pragma omp parallel for schedule(dynamic, 1)
-  for (int64_t level = 0; level < levels; ++level) {
-    const float* level_table = table + level * table_size * f;
-    const int64_t resolution = resolutions[level];
-    const bool level_dense = dense[level];
-    for (int64_t p = 0; p < n; ++p) {
-      Cell cell;
-      locate(x + 3 * p, resolution, table_size, level_dense, cell);
-      float* target = y + p * levels * f + level * f;
-      for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
-      for (int c = 0; c < 8; ++c) {
-        const float* entry = level_table + cell.index[c] * f;
-        for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
-      }
-    }
+  check_inputs(points, tables, resolutions.size());
+  const auto levels = make_levels(resolutions, dense);
+  const int64_t n = points.size(0), table_size = tables.size(1), f = tables.size(2);
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  auto out = torch::empty({n_levels, n, f}, points.options());
+  if (f == 2) {
+    forward_impl<2>(points.data_ptr<float>(), tables.data_ptr<float>(), out.data_ptr<float>(), n, levels, table_size, f);
+  } else {
+    forward_impl<0>(points.data_ptr<float>(), tables.data_ptr<float>(), out.data_ptr<float>(), n, levels, table_size, f);
   }
-  return out;
+  return out.transpose(0, 1).reshape({n, n_levels * f});  // back to N x (L F), one pass
 }
 
 // Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              bool want_point_grad) {
-  check_inputs(points, tables);
-  grad_out = grad_out.contiguous();
-  const int64_t n = points.size(0), levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
-  auto grad_tables = torch::zeros_like(tables);
-  torch::Tensor grad_points;
-  const float* x = points.data_ptr<float>();
-  const float* g = grad_out.data_ptr<float>();
-  const float* table = tables.data_ptr<float>();
-  float* gt = grad_tables.data_ptr<float>();
-  // per-level point gradients, summed at the end: levels run on different threads
-  auto point_grad_by_level = want_point_grad ? torch::zeros({levels, n, 3}, points.options()) : torch::Tensor();
+  check_inputs(points, tables, resolutions.size());
+  const auto levels = make_levels(resolutions, dense);
+  const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
+  TORCH_CHECK(grad_out.size(0) == n && grad_out.size(1) == n_levels * f, "grad_out must be N x (L F)");
+  // N x L x F -> L x N x F, one contiguous stream per level
+  const auto level_major = grad_out.view({n, n_levels, f}).transpose(0, 1).contiguous();
+  auto grad_tables = torch::empty_like(tables);
+  auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
-#pragma omp parallel for schedule(dynamic, 1)
-  for (int64_t level = 0; level < levels; ++level) {
-    const int64_t resolution = resolutions[level];
-    const bool level_dense = dense[level];
-    float* level_grad = gt + level * table_size * f;
-    const float* level_table = table + level * table_size * f;
-    float* gp = gpl != nullptr ? gpl + level * n * 3 : nullptr;
-    for (int64_t p = 0; p < n; ++p) {
-      Cell cell;
-      locate(x + 3 * p, resolution, table_size, level_dense, cell);
-      const float* upstream = g + p * levels * f + level * f;
-      for (int c = 0; c < 8; ++c) {
-        float* entry = level_grad + cell.index[c] * f;
-        for (int64_t k = 0; k < f; ++k) entry[k] += cell.weight[c] * upstream[k];
-      }
-      if (gp != nullptr) {
-        // d/dx_a sum_c w_c <f_c, g> with dw_c/dfrac_a = (+-1) prod_{b != a} w_b and dfrac_a/dx_a = N
-        for (int a = 0; a < 3; ++a) {
-          float total = 0.0f;
-          for (int c = 0; c < 8; ++c) {
-            float partial = ((c >> a) & 1) ? 1.0f : -1.0f;
-            for (int b = 0; b < 3; ++b) {
-              if (b == a) continue;
-              partial *= ((c >> b) & 1) ? cell.frac[b] : cell.one_minus[b];
-            }
-            const float* entry = level_table + cell.index[c] * f;
-            float dot = 0.0f;
-            for (int64_t k = 0; k < f; ++k) dot += entry[k] * upstream[k];
-            total += partial * dot;
-          }
-          gp[3 * p + a] = total * static_cast<float>(resolution);
-        }
-      }
-    }
+  if (f == 2) {
+    backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
+                     gpl, n, levels, table_size, f);
+  } else {
+    backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
+                     gpl, n, levels, table_size, f);
   }
-  if (want_point_grad) grad_points = point_grad_by_level.sum(0);
-  return {grad_tables, grad_points};
+  return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
