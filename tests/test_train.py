@@ -15,24 +15,74 @@ import torch
 from objnerf.cli import compose
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.rays import MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, hat, intersect_aabb, se3_exp
-from objnerf.train.render import compositing_weights
+from objnerf.train.render import (OccupancyGrid, compositing_weights, exclusive_sum_by_ray, march_rays,
+                                   march_rays_reference, march_steps)
 from tests.conftest import render_once, run_stage
 
 
-def test_weights_of_a_constant_density_slab():
-    sigma, length, m = 7.0, 0.5, 400
-    deltas = torch.full((1, m), length / m, dtype=torch.float64)
-    weights, final = compositing_weights(torch.full((1, m), sigma, dtype=torch.float64), deltas)
-    i = np.arange(m)
-    step = length / m
-    expected = np.exp(-sigma * i * step) * (1 - np.exp(-sigma * step))  # T_i (1 - exp(-sigma delta))
-    np.testing.assert_allclose(weights[0].numpy(), expected, rtol=1e-10)
-    assert math.isclose(float(weights.sum()), 1 - math.exp(-sigma * length), rel_tol=1e-10)
-    assert math.isclose(float(final), math.exp(-sigma * length), rel_tol=1e-10)
-    # expected termination depth: int_0^L t sigma exp(-sigma t) dt = 1/sigma - (L + 1/sigma) exp(-sigma L)
-    t_mid = (i + 0.5) * step
-    closed = 1 / sigma - (length + 1 / sigma) * math.exp(-sigma * length)
-    assert abs(float((weights[0].numpy() * t_mid).sum()) - closed) < step
+def test_weights_of_constant_density_slabs():
+    """Three rays in one packed batch, each through a slab of its own density (and one ray with
+    no samples), against the closed forms."""
+    slabs = [(7.0, 0.5, 400), (2.0, 0.3, 150), (30.0, 0.2, 250)]  # sigma, length, samples
+    ray_indices = torch.cat([torch.full((m,), r if r < 2 else 3) for r, (_, _, m) in enumerate(slabs)])
+    sigmas = torch.cat([torch.full((m,), sigma, dtype=torch.float64) for sigma, _, m in slabs])
+    deltas = torch.cat([torch.full((m,), length / m, dtype=torch.float64) for _, length, m in slabs])
+    weights, final = compositing_weights(sigmas, deltas, ray_indices, 4)
+    assert float(final[2]) == 1.0  # no samples: the ray goes through
+    offset = 0
+    for ray, (sigma, length, m) in zip((0, 1, 3), slabs):
+        w = weights[offset:offset + m].numpy()
+        offset += m
+        i = np.arange(m)
+        step = length / m
+        expected = np.exp(-sigma * i * step) * (1 - np.exp(-sigma * step))  # T_i (1 - exp(-sigma delta))
+        np.testing.assert_allclose(w, expected, rtol=1e-10)
+        assert math.isclose(float(w.sum()), 1 - math.exp(-sigma * length), rel_tol=1e-10)
+        assert math.isclose(float(final[ray]), math.exp(-sigma * length), rel_tol=1e-10)
+        # expected termination depth: int_0^L t sigma exp(-sigma t) dt = 1/sigma - (L + 1/sigma) exp(-sigma L)
+        t_mid = (i + 0.5) * step
+        closed = 1 / sigma - (length + 1 / sigma) * math.exp(-sigma * length)
+        assert abs(float((w * t_mid).sum()) - closed) < step
+
+
+def test_packed_transmittance_in_float32_against_a_per_ray_float64_loop():
+    """Many rays in one batch: the batch-wide cumsum must not leak rounding between rays."""
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 60, size=3000)
+    ray_indices = torch.from_numpy(np.repeat(np.arange(len(counts)), counts))
+    optical = rng.exponential(0.3, size=int(counts.sum()))
+    got = exclusive_sum_by_ray(torch.from_numpy(optical).float(), ray_indices, len(counts))
+    expected, offset = np.zeros_like(optical), 0
+    for m in counts:
+        expected[offset:offset + m] = np.concatenate([[0.0], np.cumsum(optical[offset:offset + m])[:-1]]) if m else []
+        offset += m
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("warm, jitter", [(True, True), (True, False), (False, True)])
+def test_fused_marcher_matches_the_reference(warm: bool, jitter: bool):
+    from objnerf.train import fused
+
+    assert fused.available()
+    generator = torch.Generator().manual_seed(4)
+    aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]])
+    grid = OccupancyGrid(aabb, 16, 0.01, torch.device("cpu"))
+    grid.occupied = torch.rand(16**3, generator=generator) < 0.3
+    grid.warm = warm
+    origins = torch.randn(500, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, 0.8])
+    directions = torch.nn.functional.normalize(torch.tensor([0.05, 0.07, 0.2]) - origins, dim=-1)
+    directions = torch.nn.functional.normalize(directions + 0.1 * torch.randn(500, 3, generator=generator), dim=-1)
+    t_near, t_far = intersect_aabb(origins, directions, aabb)
+    hits = torch.isfinite(t_near)
+    origins, directions, t_near, t_far = origins[hits], directions[hits], t_near[hits], t_far[hits]
+    assert len(origins) > 300
+    offsets = torch.rand(len(origins), generator=generator) if jitter else None
+    steps = march_steps(t_near, t_far, 0.004, 513)
+    expected = march_rays_reference(origins, directions, t_near, t_far, 0.004, steps, grid, offsets)
+    got = march_rays(origins, directions, t_near, t_far, 0.004, 513, grid, offsets)
+    assert len(expected.ray_indices) > 1000
+    assert torch.equal(got.ray_indices, expected.ray_indices)
+    assert torch.equal(got.t_starts, expected.t_starts) and torch.equal(got.t_ends, expected.t_ends)
 
 
 def test_aabb_clipping_against_brute_force():

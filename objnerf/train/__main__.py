@@ -42,6 +42,7 @@ from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb
 from objnerf.train.render import OccupancyGrid, render_rays
 
 OCCUPANCY_UPDATE_EVERY = 16
+FIRST_GRID_UPDATES = (2, 4, 8)  # ours: before the grid prunes, a step marches every cell and costs ~10x
 DEPTH_LOSS_MAX_TRANSMITTANCE = 1e-4  # the paper: depth supervises rays with T_N < 1e-4
 FIELD_ADAM = {"betas": (0.9, 0.99), "eps": 1e-15}  # Instant-NGP
 POSE_ADAM = {"betas": (0.9, 0.99), "eps": 1e-9}  # the paper
@@ -133,7 +134,7 @@ class Trainer:
         self.step_index = 0
         self.samples_seen = 0
         self.train_seconds = 0.0
-        self.warmup = max(50, cfg.train.steps // 10)
+        self.first_grid_updates = FIRST_GRID_UPDATES
 
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
@@ -176,7 +177,7 @@ class Trainer:
         if cfg.optimize_extrinsics:
             self.pose_optimizer.step()
         self.step_index += 1
-        if self.step_index >= self.warmup and self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
+        if self.step_index in self.first_grid_updates or self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
             self.grid.update(self.field, self.generator)
         return loss.item(), out.n_samples
 

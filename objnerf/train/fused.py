@@ -1,10 +1,12 @@
-"""The fused CPU hash encoding: ``csrc/hashgrid.cpp`` compiled once with
-``torch.utils.cpp_extension`` and cached in ``build/torch_extensions`` (``make`` builds it at
-install time; a missing build is compiled on first use, about a minute).
+"""The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``) and the ray marcher
+(``csrc/marching.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in
+``build/torch_extensions`` (``make`` builds them at install time; a missing build is compiled on
+first use, about a minute).
 
 :class:`HashGridFused` has the same parameters and outputs as
 :class:`~objnerf.train.encoding.HashGridReference` and is used automatically for float32 CPU
-tensors; on CUDA, or if the extension cannot be built, the reference runs instead.
+tensors; ``render.march_rays`` uses the marcher the same way. On CUDA, or if the extension
+cannot be built, the plain PyTorch references run instead.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "hashgrid.cpp"
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "module.cpp")]
 BUILD_DIR = Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
 
 
@@ -30,8 +32,10 @@ def extension():
 
     BUILD_DIR.mkdir(parents=True, exist_ok=True)
     try:
-        return load(name="objnerf_hashgrid", sources=[str(SOURCE)], build_directory=str(BUILD_DIR),
-                    extra_cflags=["-O3", "-march=native", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=False)
+        # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
+        return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(BUILD_DIR),
+                    extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"], extra_ldflags=["-fopenmp"],
+                    verbose=False)
     except Exception as err:  # a missing compiler must not stop training: the reference still works
         warnings.warn(f"fused hash grid unavailable, using the plain PyTorch encoding ({type(err).__name__}: {err})")
         return None

@@ -1,12 +1,17 @@
 """Sampling along rays and volume rendering (the paper's equation 1).
 
-Samples are kept as a dense ``R x M`` grid (R rays, M steps of length ``dt`` from where each ray
-enters the object's box) with a boolean ``valid`` mask: the field is evaluated only at valid
-samples, everything else is zero. That keeps the compositing a plain ``cumsum`` along dim 1.
+Samples are *packed*, as in nerfacc: a flat list of ``S`` samples, ray by ray, each with its
+``ray_indices`` entry (which of the ``R`` rays it belongs to) and its ``t_starts`` / ``t_ends``
+(distances along the unit-direction ray). Only samples in occupied cells of the occupancy grid
+are made, so the field never sees empty space. Sums along a ray are segment sums over
+``ray_indices``.
 
-A sample is valid when it lies inside the box (``t < t_far``), in an occupied cell of the
-occupancy grid, and, when a no-grad density pass has been made, before the ray's transmittance
-fell under ``EARLY_STOP_TRANSMITTANCE`` (early termination).
+Marching: ray ``r`` takes steps ``t_k = t_near + (k + offset_r) step`` (``offset`` is a random
+jitter in [0, 1) while training, 0.5 otherwise), keeps those with ``t_k < t_far`` in occupied
+cells, and, after a no-grad density pass (early termination), drops those after the ray's
+transmittance fell under ``EARLY_STOP_TRANSMITTANCE``. The fused C++ marcher
+(``csrc/marching.cpp``) does this on the CPU; :func:`march_rays_reference` is the plain PyTorch
+definition it is tested against, and the path on CUDA.
 """
 
 from __future__ import annotations
@@ -23,29 +28,70 @@ EARLY_STOP_TRANSMITTANCE = 1e-4
 
 @dataclass
 class RaySamples:
-    t_starts: torch.Tensor  # R x M, distance along unit-direction rays
-    t_ends: torch.Tensor  # R x M
-    valid: torch.Tensor  # R x M bool
-    positions: torch.Tensor  # R x M x 3 sample midpoints
+    ray_indices: torch.Tensor  # S int64, non-decreasing
+    t_starts: torch.Tensor  # S
+    t_ends: torch.Tensor  # S
+    n_rays: int
 
     @property
     def deltas(self) -> torch.Tensor:
         return self.t_ends - self.t_starts
 
+    @property
+    def t_mid(self) -> torch.Tensor:
+        return 0.5 * (self.t_starts + self.t_ends)
 
-def compositing_weights(sigmas: torch.Tensor, deltas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``w_i = T_i (1 - exp(-sigma_i delta_i))`` with ``T_i = exp(-sum_{j<i} sigma_j delta_j)``,
-    along dim -1; also returns the final transmittance ``T_N = exp(-sum_i sigma_i delta_i)``.
+    def subset(self, keep: torch.Tensor) -> "RaySamples":
+        return RaySamples(self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep], self.n_rays)
 
-    >>> w, t_final = compositing_weights(torch.tensor([[0.0, 1e9, 5.0]]), torch.ones(1, 3))
-    >>> w.tolist(), float(t_final)  # an opaque second sample takes all the weight
-    ([[0.0, 1.0, 0.0]], 0.0)
+    def positions(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """S x 3 sample midpoints (differentiable in the rays, for pose optimisation)."""
+        return origins[self.ray_indices] + self.t_mid[:, None] * directions[self.ray_indices]
+
+
+def sum_by_ray(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """``out[r] = sum_{i: ray_indices[i] = r} values[i]`` (values S or S x C).
+
+    >>> sum_by_ray(torch.tensor([1.0, 2.0, 4.0]), torch.tensor([0, 0, 2]), 3).tolist()
+    [3.0, 0.0, 4.0]
+    """
+    out = torch.zeros((n_rays,) + values.shape[1:], dtype=values.dtype, device=values.device)
+    return out.index_add(0, ray_indices, values)
+
+
+def exclusive_sum_by_ray(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """``out[i] = sum of values[j] over the samples j < i of the same ray`` (packed samples,
+    ``ray_indices`` non-decreasing). In float64: one cumsum runs over every ray of the batch, and
+    in float32 its rounding would leak a batch-sized error into each ray's sum.
+
+    >>> exclusive_sum_by_ray(torch.tensor([1.0, 2.0, 4.0, 8.0]), torch.tensor([0, 0, 1, 1]), 2).tolist()
+    [0.0, 1.0, 0.0, 4.0]
+    """
+    wide = values.double()
+    inclusive = torch.cumsum(wide, dim=0)
+    exclusive = inclusive - wide
+    # subtract, for each sample, the running total at the first sample of its ray
+    first = torch.searchsorted(ray_indices, torch.arange(n_rays, device=ray_indices.device))
+    first = first.clamp(max=max(len(values) - 1, 0))
+    start_total = exclusive[first] if len(values) else exclusive.new_zeros(n_rays)
+    return (exclusive - start_total[ray_indices]).to(values.dtype)
+
+
+def compositing_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
+                        n_rays: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``w_i = T_i (1 - exp(-sigma_i delta_i))`` with ``T_i = exp(-sum_{j<i} sigma_j delta_j)``
+    over the earlier samples of the same ray; also the final transmittance of each ray,
+    ``T_N = exp(-sum_i sigma_i delta_i)`` (1 for a ray without samples).
+
+    >>> w, t_final = compositing_weights(torch.tensor([0.0, 1e9, 5.0, 1.0]), torch.ones(4),
+    ...                                  torch.tensor([0, 0, 0, 2]), 3)
+    >>> w.tolist()[:3], t_final.tolist()[:2]  # an opaque second sample takes all the weight
+    ([0.0, 1.0, 0.0], [0.0, 1.0])
     """
     optical = sigmas * deltas
-    before = torch.cumsum(optical, dim=-1) - optical  # exclusive cumsum
-    transmittance = torch.exp(-before)
+    transmittance = torch.exp(-exclusive_sum_by_ray(optical, ray_indices, n_rays))
     weights = transmittance * (1.0 - torch.exp(-optical))
-    return weights, torch.exp(-optical.sum(dim=-1))
+    return weights, torch.exp(-sum_by_ray(optical, ray_indices, n_rays))
 
 
 class OccupancyGrid:
@@ -94,46 +140,51 @@ class OccupancyGrid:
         self.density, self.occupied, self.warm = state["density"], state["occupied"], state["warm"]
 
 
-def sample_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
-                step: float, max_samples: int, grid: OccupancyGrid, jitter: torch.Tensor | None) -> RaySamples:
-    """Steps of length ``step`` from ``t_near`` (offset by ``jitter`` in [0, 1) of a step while
-    training, so the samples cover the ray), cut at ``t_far`` and at unoccupied cells."""
+def march_steps(t_near: torch.Tensor, t_far: torch.Tensor, step: float, max_samples: int) -> int:
+    """Steps to take on every ray of a batch: enough for its longest ray, at most ``max_samples``."""
     span = float((t_far - t_near).max()) if len(t_near) else 0.0
-    m = max(1, min(max_samples, int(math.ceil(span / step))))
-    k = torch.arange(m, device=origins.device, dtype=origins.dtype)
-    offset = jitter[:, None] if jitter is not None else 0.5
+    return max(1, min(max_samples, int(math.ceil(span / step))))
+
+
+def march_rays_reference(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
+                         step: float, steps: int, grid: OccupancyGrid, offsets: torch.Tensor | None) -> RaySamples:
+    """The marching rule in plain PyTorch, over a dense ``R x steps`` grid of candidates."""
+    k = torch.arange(steps, device=origins.device, dtype=origins.dtype)
+    offset = offsets[:, None] if offsets is not None else 0.5
     t_mid = t_near[:, None] + (k[None] + offset) * step
     positions = origins[:, None, :] + t_mid[..., None] * directions[:, None, :]
-    valid = (t_mid < t_far[:, None]) & grid.is_occupied(positions)
-    return RaySamples(t_starts=t_mid - 0.5 * step, t_ends=t_mid + 0.5 * step, valid=valid, positions=positions)
+    keep = (t_mid < t_far[:, None]) & grid.is_occupied(positions)
+    ray_indices, _ = keep.nonzero(as_tuple=True)
+    t = t_mid[keep]
+    return RaySamples(ray_indices, t - 0.5 * step, t + 0.5 * step, len(origins))
 
 
-def evaluate_field(field: ObjectField, samples: RaySamples, directions: torch.Tensor,
-                   with_colour: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Density (R x M) and colour (R x M x 3) at the valid samples, zero elsewhere."""
-    r, m = samples.valid.shape
-    sigmas = torch.zeros(r, m, device=directions.device)
-    index = samples.valid.nonzero(as_tuple=True)
-    if not index[0].numel():
-        return sigmas, (torch.zeros(r, m, 3, device=directions.device) if with_colour else None)
-    positions = samples.positions[index]
-    if with_colour:
-        sigma, rgb = field(positions, directions[index[0]])
-        colours = torch.zeros(r, m, 3, device=directions.device, dtype=rgb.dtype)
-        colours = colours.index_put(index, rgb)
-        return sigmas.index_put(index, sigma), colours
-    return sigmas.index_put(index, field.density(positions)), None
+def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
+               step: float, max_samples: int, grid: OccupancyGrid, offsets: torch.Tensor | None) -> RaySamples:
+    """Packed samples of the rays (module docstring); the fused marcher where it applies."""
+    steps = march_steps(t_near, t_far, step, max_samples)
+    from objnerf.train import fused
+
+    if origins.device.type != "cpu" or not fused.available():
+        return march_rays_reference(origins, directions, t_near, t_far, step, steps, grid, offsets)
+    occupied = grid.occupied if grid.warm else torch.empty(0, dtype=torch.bool)
+    ray_indices, t = fused.extension().march(
+        origins.detach().float().contiguous(), directions.detach().float().contiguous(), t_near.detach().contiguous(),
+        t_far.detach().contiguous(), offsets.detach().contiguous() if offsets is not None else torch.empty(0), step,
+        steps, occupied.contiguous(), grid.aabb.float(), grid.resolution)
+    return RaySamples(ray_indices, t - 0.5 * step, t + 0.5 * step, len(origins))
 
 
 @torch.no_grad()
-def terminate_early(field: ObjectField, samples: RaySamples, directions: torch.Tensor) -> RaySamples:
+def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor) -> RaySamples:
     """Drop samples after a ray's transmittance fell below ``EARLY_STOP_TRANSMITTANCE``, using a
     no-grad density pass (their weights are negligible, so they need no gradient)."""
-    sigmas, _ = evaluate_field(field, samples, directions, with_colour=False)
+    if not len(samples.ray_indices):
+        return samples
+    sigmas = field.density(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
-    transmittance_before = torch.exp(-(torch.cumsum(optical, dim=-1) - optical))
-    return RaySamples(samples.t_starts, samples.t_ends, samples.valid & (transmittance_before > EARLY_STOP_TRANSMITTANCE),
-                      samples.positions)
+    transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
+    return samples.subset(transmittance_before > EARLY_STOP_TRANSMITTANCE)
 
 
 @dataclass
@@ -150,12 +201,16 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
                 background: torch.Tensor, jitter: torch.Tensor | None = None, early_stop: bool = True) -> RenderedRays:
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
     background compositing)."""
-    samples = sample_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter)
+    samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter)
     if early_stop:
-        samples = terminate_early(field, samples, directions)
-    sigmas, colours = evaluate_field(field, samples, directions)
-    weights, final = compositing_weights(sigmas, samples.deltas)
-    t_mid = 0.5 * (samples.t_starts + samples.t_ends)
-    colour = (weights[..., None] * colours).sum(dim=1) + final[:, None] * background
-    return RenderedRays(colour=colour, opacity=weights.sum(dim=1), depth=(weights * t_mid).sum(dim=1),
-                        final_transmittance=final, n_samples=int(samples.valid.sum()))
+        samples = terminate_early(field, samples, origins, directions)
+    n_rays, ray_indices = len(origins), samples.ray_indices
+    if len(ray_indices):
+        sigmas, colours = field(samples.positions(origins, directions), directions[ray_indices])
+    else:  # nothing to evaluate; keep the graph so backward still works
+        sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
+    weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
+    colour = sum_by_ray(weights[:, None] * colours, ray_indices, n_rays) + final[:, None] * background
+    return RenderedRays(colour=colour, opacity=sum_by_ray(weights, ray_indices, n_rays),
+                        depth=sum_by_ray(weights * samples.t_mid, ray_indices, n_rays),
+                        final_transmittance=final, n_samples=len(ray_indices))

@@ -202,8 +202,3 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   }
   return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
 }
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP)");
-  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP)");
-}

@@ -1,0 +1,18 @@
+// The Python module of the fused CPU kernels (objnerf/train/fused.py builds it).
+#include <torch/extension.h>
+#include <vector>
+
+torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
+                               std::vector<bool> dense);
+std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
+                                             std::vector<int64_t> resolutions, std::vector<bool> dense,
+                                             bool want_point_grad);
+std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
+                                 torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
+                                 torch::Tensor aabb, int64_t resolution);
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP)");
+  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP)");
+  m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
+}
