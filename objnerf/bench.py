@@ -78,8 +78,7 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.encoding={implementation}",
                             f"train.steps={warmup + steps}"])
-    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    trainer.warmup = 0  # measure with the occupancy grid active, as most of training runs
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))  # the grid prunes from step 2: warm-up covers it
     samples_per_s, rays_per_s = [], []
     for step in range(warmup + steps):
         start = time.perf_counter()
@@ -95,7 +94,7 @@ def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> float 
     from objnerf.train.__main__ import Trainer, evaluate, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.depth=true",
-                            "train.steps=100000", "eval.previews=0"])
+                            "eval.previews=0"])
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
     trained, next_check = 0.0, check_every_s
     while trained < budget_s:

@@ -274,3 +274,34 @@ def test_fused_encoding_matches_the_reference(features: int, random_points: int)
     assert relative(out_fast, out_ref) <= 1e-5
     assert relative(fast.tables.grad, reference.tables.grad) <= 1e-5
     assert relative(p_fast.grad, p_ref.grad) <= 1e-5
+
+
+def test_reusing_the_early_termination_encoding_changes_nothing():
+    """The training pass takes the kept samples' encoding from the no-grad pass (fused path):
+    outputs and every gradient must be those of encoding again."""
+    from objnerf.train.field import ObjectField
+    from objnerf.train.fused import Precomputed
+
+    torch.manual_seed(0)
+    config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
+    field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, implementation="fused")
+    with torch.no_grad():
+        field.encoding.tables.uniform_(-1, 1)
+    positions = (torch.rand(3000, 3) * 0.2 + torch.tensor([-0.1, -0.1, 0.0])).requires_grad_(True)
+    directions = torch.nn.functional.normalize(torch.randn(3000, 3), dim=-1)
+    upstream = torch.randn(3000, 4)
+
+    def outputs_and_grads(precomputed):
+        field.zero_grad()
+        positions.grad = None
+        sigma, rgb = field(positions, directions, precomputed=precomputed)
+        (torch.cat([sigma[:, None], rgb], dim=1) * upstream).sum().backward()
+        return [sigma.detach(), rgb.detach(), positions.grad.clone()] + [p.grad.clone() for p in field.parameters()]
+
+    fresh = outputs_and_grads(None)
+    _, encoded = field.density_and_encoding(positions.detach())
+    reused = outputs_and_grads(Precomputed(encoded))
+    for a, b in zip(fresh, reused):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="do not match"):
+        field(positions, directions, precomputed=Precomputed(encoded[:10]))

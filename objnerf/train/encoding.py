@@ -91,8 +91,9 @@ class HashGridReference(nn.Module):
     def output_dim(self) -> int:
         return self.config.output_dim
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """``points``: N x 3 in [0, 1]^3 -> N x (L F) features."""
+    def forward(self, points: torch.Tensor, precomputed=None) -> torch.Tensor:
+        """``points``: N x 3 in [0, 1]^3 -> N x (L F) features. ``precomputed`` (features made
+        earlier without grad, see ``fused.Precomputed``) is a hint the reference ignores."""
         features = []
         for level, resolution in enumerate(self.resolutions):
             cell, weights = cell_and_weights(points, resolution)

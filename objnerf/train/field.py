@@ -79,15 +79,25 @@ class ObjectField(nn.Module):
         """World metres -> the unit cube of the loose box (clamped onto it)."""
         return ((positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
 
-    def geometry(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.density_net(self.encoding(self.normalise(positions)))
+    def encode(self, positions: torch.Tensor, precomputed=None) -> torch.Tensor:
+        return self.encoding(self.normalise(positions), precomputed)
+
+    def geometry(self, positions: torch.Tensor, precomputed=None) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.density_net(self.encode(positions, precomputed))
         return TruncExp.apply(out[:, 0]), out[:, 1:]
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         return self.geometry(positions)[0]
 
-    def forward(self, positions: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``sigma`` (N) and ``rgb`` (N x 3) at world ``positions`` seen along unit ``directions``."""
-        sigma, features = self.geometry(positions)
+    @torch.no_grad()
+    def density_and_encoding(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sigma`` at ``positions`` and their encoding, to be passed back as ``precomputed``."""
+        encoded = self.encode(positions)
+        return torch.exp(self.density_net(encoded)[:, 0]), encoded
+
+    def forward(self, positions: torch.Tensor, directions: torch.Tensor, precomputed=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sigma`` (N) and ``rgb`` (N x 3) at world ``positions`` seen along unit ``directions``;
+        ``precomputed``: the encoding of these positions, from :meth:`density_and_encoding`."""
+        sigma, features = self.geometry(positions, precomputed)
         rgb = torch.sigmoid(self.colour_net(torch.cat([features, spherical_harmonics_deg3(directions)], dim=-1)))
         return sigma, rgb

@@ -45,12 +45,24 @@ def available() -> bool:
     return extension() is not None
 
 
+class Precomputed:
+    """Encoded features computed earlier (without grad) for exactly these points: the early
+    termination pass encodes every sample, and the training pass reuses the rows it keeps
+    instead of encoding them again. Not a tensor argument, so autograd treats the features as
+    this function's own output."""
+
+    def __init__(self, features: torch.Tensor):
+        self.features = features
+
+
 class _HashGridFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points, tables, resolutions, dense):
+    def forward(ctx, points, tables, resolutions, dense, precomputed):
         points = points.contiguous()
         ctx.save_for_backward(points, tables)
         ctx.resolutions, ctx.dense = resolutions, dense
+        if precomputed is not None:
+            return precomputed.features
         return extension().forward(points, tables, resolutions, dense)
 
     @staticmethod
@@ -58,7 +70,7 @@ class _HashGridFunction(torch.autograd.Function):
         points, tables = ctx.saved_tensors
         grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
                                                         ctx.needs_input_grad[0])
-        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None
+        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None, None
 
 
 class HashGridFused(HashGridReference):
@@ -68,10 +80,13 @@ class HashGridFused(HashGridReference):
         super().__init__(config)
         self.dense = [config.level_is_dense(r) for r in self.resolutions]
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, precomputed: Precomputed | None = None) -> torch.Tensor:
+        """``precomputed``: this encoding's output at ``points``, made earlier without grad."""
         if points.device.type != "cpu" or points.dtype != torch.float32 or self.tables.dtype != torch.float32:
             return super().forward(points)
-        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense)
+        if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
+            raise ValueError("precomputed features do not match the points")
+        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed)
 
 
 def build() -> None:

@@ -21,7 +21,9 @@ from dataclasses import dataclass
 
 import torch
 
+from objnerf.train import fused
 from objnerf.train.field import ObjectField
+from objnerf.train.fused import Precomputed
 
 EARLY_STOP_TRANSMITTANCE = 1e-4
 
@@ -163,8 +165,6 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
                step: float, max_samples: int, grid: OccupancyGrid, offsets: torch.Tensor | None) -> RaySamples:
     """Packed samples of the rays (module docstring); the fused marcher where it applies."""
     steps = march_steps(t_near, t_far, step, max_samples)
-    from objnerf.train import fused
-
     if origins.device.type != "cpu" or not fused.available():
         return march_rays_reference(origins, directions, t_near, t_far, step, steps, grid, offsets)
     occupied = grid.occupied if grid.warm else torch.empty(0, dtype=torch.bool)
@@ -176,15 +176,18 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
 
 
 @torch.no_grad()
-def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor) -> RaySamples:
+def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor,
+                    directions: torch.Tensor) -> tuple[RaySamples, torch.Tensor | None]:
     """Drop samples after a ray's transmittance fell below ``EARLY_STOP_TRANSMITTANCE``, using a
-    no-grad density pass (their weights are negligible, so they need no gradient)."""
+    no-grad density pass (their weights are negligible, so they need no gradient). Also returns
+    the kept samples' encoding, for the training pass to reuse (None if nothing was evaluated)."""
     if not len(samples.ray_indices):
-        return samples
-    sigmas = field.density(samples.positions(origins, directions))
+        return samples, None
+    sigmas, encoded = field.density_and_encoding(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
     transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
-    return samples.subset(transmittance_before > EARLY_STOP_TRANSMITTANCE)
+    keep = transmittance_before > EARLY_STOP_TRANSMITTANCE
+    return samples.subset(keep), encoded[keep]
 
 
 @dataclass
@@ -202,11 +205,13 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
     background compositing)."""
     samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter)
+    encoded = None
     if early_stop:
-        samples = terminate_early(field, samples, origins, directions)
+        samples, encoded = terminate_early(field, samples, origins, directions)
     n_rays, ray_indices = len(origins), samples.ray_indices
     if len(ray_indices):
-        sigmas, colours = field(samples.positions(origins, directions), directions[ray_indices])
+        sigmas, colours = field(samples.positions(origins, directions), directions[ray_indices],
+                                precomputed=Precomputed(encoded) if encoded is not None else None)
     else:  # nothing to evaluate; keep the graph so backward still works
         sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
     weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
