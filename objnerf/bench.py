@@ -76,7 +76,7 @@ def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) ->
 def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float]:
     from objnerf.train.__main__ import Trainer, prepare
 
-    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.encoding={implementation}",
+    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.kernels={implementation}",
                             f"train.steps={warmup + steps}"])
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))  # the grid prunes from step 2: warm-up covers it
     samples_per_s, rays_per_s = [], []

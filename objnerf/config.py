@@ -177,7 +177,7 @@ class TrainSettings:
     occupancy_resolution: int = MISSING
     checkpoint_every: int = MISSING
     device: str = MISSING  # auto | cpu | cuda
-    encoding: str = MISSING  # auto | fused | reference
+    kernels: str = MISSING  # auto | fused | reference
     field: HashGrid = field(default_factory=HashGrid)
 
 

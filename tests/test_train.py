@@ -284,7 +284,7 @@ def test_reusing_the_early_termination_encoding_changes_nothing():
 
     torch.manual_seed(0)
     config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
-    field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, implementation="fused")
+    field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, kernels="fused")
     with torch.no_grad():
         field.encoding.tables.uniform_(-1, 1)
     positions = (torch.rand(3000, 3) * 0.2 + torch.tensor([-0.1, -0.1, 0.0])).requires_grad_(True)

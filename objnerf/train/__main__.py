@@ -37,7 +37,7 @@ from objnerf.poses.metrics import pose_error_summary
 from objnerf.train.data import PixelPool, build_pool
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.evaluate import pooled_metrics, render_view, score_view, write_previews
-from objnerf.train.field import ENCODINGS, ObjectField
+from objnerf.train.field import KERNELS, ObjectField
 from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb, se3_exp, world_rays
 from objnerf.train.render import OccupancyGrid, render_rays
 
@@ -66,8 +66,8 @@ def check_config(cfg: DictConfig) -> None:
             raise ConfigError(f"train.{key}", f"must be at least 1, got {t[key]}")
     if t.n_views is not None and t.n_views < 1:
         raise ConfigError("train.n_views", f"must be null (every view) or at least 1, got {t.n_views}")
-    if t.encoding not in ENCODINGS:
-        raise ConfigError("train.encoding", f"unknown encoding {t.encoding!r}; allowed: {', '.join(ENCODINGS)}")
+    if t.kernels not in KERNELS:
+        raise ConfigError("train.kernels", f"unknown kernels {t.kernels!r}; allowed: {', '.join(KERNELS)}")
     if cfg.eval.split not in ("test", "train"):
         raise ConfigError("eval.split", f"must be test or train, got {cfg.eval.split!r}")
     grid = t.field
@@ -121,7 +121,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         grid_cfg = HashGridConfig(**plain(cfg.train.field))
         aabb = torch.from_numpy(setup.target.aabb).float()
-        self.field = ObjectField(aabb, grid_cfg, implementation=cfg.train.encoding).to(device)
+        self.field = ObjectField(aabb, grid_cfg, kernels=cfg.train.kernels).to(device)
         initial = torch.from_numpy(np.stack([f.transform_matrix for f in setup.train_frames])).float()
         self.poses = PoseCorrection(initial, learnable=cfg.train.optimize_extrinsics).to(device)
         self.grid = OccupancyGrid(self.field.aabb, cfg.train.occupancy_resolution, setup.step, device)

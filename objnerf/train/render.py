@@ -162,10 +162,12 @@ def march_rays_reference(origins: torch.Tensor, directions: torch.Tensor, t_near
 
 
 def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
-               step: float, max_samples: int, grid: OccupancyGrid, offsets: torch.Tensor | None) -> RaySamples:
-    """Packed samples of the rays (module docstring); the fused marcher where it applies."""
+               step: float, max_samples: int, grid: OccupancyGrid, offsets: torch.Tensor | None,
+               use_fused: bool = True) -> RaySamples:
+    """Packed samples of the rays (module docstring); the fused marcher if ``use_fused`` and it
+    applies (CPU, built)."""
     steps = march_steps(t_near, t_far, step, max_samples)
-    if origins.device.type != "cpu" or not fused.available():
+    if not use_fused or origins.device.type != "cpu" or not fused.available():
         return march_rays_reference(origins, directions, t_near, t_far, step, steps, grid, offsets)
     occupied = grid.occupied if grid.warm else torch.empty(0, dtype=torch.bool)
     ray_indices, t = fused.extension().march(
@@ -204,7 +206,7 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
                 background: torch.Tensor, jitter: torch.Tensor | None = None, early_stop: bool = True) -> RenderedRays:
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
     background compositing)."""
-    samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter)
+    samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter, use_fused=field.fused)
     encoded = None
     if early_stop:
         samples, encoded = terminate_early(field, samples, origins, directions)

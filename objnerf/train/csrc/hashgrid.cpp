@@ -163,6 +163,24 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
   }
 }
 
+// Between level-major L x N x F and row-major N x (L F). torch's generic strided copy took
+// 6 to 9 ms for one such transpose of 100k points here; this takes about 2.
+void transpose_levels(const float* in, float* out, int64_t n, int64_t n_levels, int64_t f, bool to_rows) {
+#pragma omp parallel for schedule(static)
+  for (int64_t p = 0; p < n; ++p) {
+    for (int64_t l = 0; l < n_levels; ++l) {
+      const int64_t level_major = (l * n + p) * f, row_major = (p * n_levels + l) * f;
+      for (int64_t k = 0; k < f; ++k) {
+        if (to_rows) {
+          out[row_major + k] = in[level_major + k];
+        } else {
+          out[level_major + k] = in[row_major + k];
+        }
+      }
+    }
+  }
+}
+
 }  // namespace
 
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
@@ -177,7 +195,9 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
   } else {
     forward_impl<0>(points.data_ptr<float>(), tables.data_ptr<float>(), out.data_ptr<float>(), n, levels, table_size, f);
   }
-  return out.transpose(0, 1).reshape({n, n_levels * f});  // back to N x (L F), one pass
+  auto rows = torch::empty({n, n_levels * f}, points.options());
+  transpose_levels(out.data_ptr<float>(), rows.data_ptr<float>(), n, n_levels, f, true);
+  return rows;
 }
 
 // Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
@@ -187,9 +207,12 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   check_inputs(points, tables, resolutions.size());
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
-  TORCH_CHECK(grad_out.size(0) == n && grad_out.size(1) == n_levels * f, "grad_out must be N x (L F)");
+  TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == n && grad_out.size(1) == n_levels * f, "grad_out must be N x (L F)");
+  TORCH_CHECK(grad_out.scalar_type() == torch::kFloat32, "grad_out must be float32");
+  grad_out = grad_out.contiguous();
   // N x L x F -> L x N x F, one contiguous stream per level
-  const auto level_major = grad_out.view({n, n_levels, f}).transpose(0, 1).contiguous();
+  auto level_major = torch::empty({n_levels, n, f}, grad_out.options());
+  transpose_levels(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f, false);
   auto grad_tables = torch::empty_like(tables);
   auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
