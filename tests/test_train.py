@@ -305,3 +305,24 @@ def test_reusing_the_early_termination_encoding_changes_nothing():
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="do not match"):
         field(positions, directions, precomputed=Precomputed(encoded[:10]))
+
+
+def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, tmp_path: Path):
+    """The same seeded run on the fused kernels and on plain PyTorch: the encodings agree to
+    float rounding and the marchers exactly, so the metrics agree closely (not bit for bit:
+    rounding differences grow over the steps)."""
+    from objnerf.train.__main__ import Trainer, evaluate, prepare
+
+    metrics = {}
+    for kernels in ("fused", "reference"):
+        cfg = compose("train", [f"data={cup_close}", "object=cup", "out_dir=/nonexistent", "train.steps=120",
+                                "eval.split=train", "eval.previews=0", f"train.kernels={kernels}", *SMALL_TRAIN])
+        trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+        assert trainer.field.fused == (kernels == "fused")
+        for _ in range(cfg.train.steps):
+            trainer.train_step()
+        metrics[kernels] = evaluate(cfg, trainer, tmp_path / kernels)
+    fused_run, reference_run = metrics["fused"], metrics["reference"]
+    assert fused_run["iou"] > 0.8, fused_run
+    assert abs(fused_run["iou"] - reference_run["iou"]) < 0.005, metrics
+    assert abs(fused_run["depth_mae_cm"] - reference_run["depth_mae_cm"]) < 0.05, metrics
