@@ -15,6 +15,7 @@ PyTorch reference, measured in one run on the same inputs.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import statistics
@@ -90,14 +91,16 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
     return statistics.median(samples_per_s), statistics.median(rays_per_s)
 
 
-def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> float | None:
+def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[float | None, list[dict]]:
+    """Training seconds until the test-view metrics first meet the targets (None if not within
+    ``budget_s``), and every check made on the way."""
     from objnerf.train.__main__ import Trainer, evaluate, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.depth=true",
                             "eval.previews=0"])
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    trained, next_check = 0.0, check_every_s
-    while trained < budget_s:
+    trained, next_check, checks = 0.0, check_every_s, []
+    while trained < budget_s and trainer.step_index < cfg.train.steps:
         start = time.perf_counter()
         trainer.train_step()
         trained += time.perf_counter() - start
@@ -105,10 +108,14 @@ def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> float 
             next_check += check_every_s
             with tempfile.TemporaryDirectory() as scratch:
                 metrics = evaluate(cfg, trainer, Path(scratch))
-            print(f"  {trained:6.1f} s trained: depth MAE {metrics['depth_mae_cm']:.3f} cm, IoU {metrics['iou']:.4f}")
+            checks.append({"train_seconds": trained, "step": trainer.step_index, "iou": metrics["iou"],
+                           # NaN (nothing rendered yet) is not JSON
+                           "depth_mae_cm": None if math.isnan(metrics["depth_mae_cm"]) else metrics["depth_mae_cm"]})
+            print(f"  {trained:6.1f} s trained (step {trainer.step_index}): depth MAE {metrics['depth_mae_cm']:.3f} cm, "
+                  f"IoU {metrics['iou']:.4f}")
             if metrics["depth_mae_cm"] <= TTQ_MAE_CM and metrics["iou"] >= TTQ_IOU:
-                return trained
-    return None
+                return trained, checks
+    return None, checks
 
 
 def run(cfg: DictConfig) -> dict:
@@ -127,7 +134,7 @@ def run(cfg: DictConfig) -> dict:
     if not quick:
         width, height = cfg.ttq_width, cfg.ttq_height
         full = render_cup(data_root / f"cup-{width}x{height}", 100, 10, width, height)
-        result["time_to_quality_s"] = time_to_quality(full, cfg.budget_s, cfg.check_every_s)
+        result["time_to_quality_s"], result["time_to_quality_checks"] = time_to_quality(full, cfg.budget_s, cfg.check_every_s)
         result["time_to_quality_dataset"] = f"cup, radius 0.6, 100 training views, {width}x{height}, 10 test views"
     result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
                         for k in ("encoding_points_per_s", "train_samples_per_s")}
