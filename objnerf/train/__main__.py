@@ -34,6 +34,7 @@ from objnerf.cli import flatten, plain, stage_main
 from objnerf.dataset import Dataset, Frame, SceneObject, load_dataset
 from objnerf.errors import ConfigError
 from objnerf.poses.metrics import pose_error_summary
+from objnerf.train.allocator import reuse_freed_memory
 from objnerf.train.data import PixelPool, build_pool
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.evaluate import pooled_metrics, render_view, score_view, write_previews
@@ -116,6 +117,7 @@ def fingerprint(cfg: DictConfig) -> str:
 
 class Trainer:
     def __init__(self, cfg: DictConfig, setup: Setup, device: torch.device):
+        reuse_freed_memory()
         self.cfg, self.setup, self.device = cfg, setup, device
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
