@@ -326,3 +326,12 @@ def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, 
     assert fused_run["iou"] > 0.8, fused_run
     assert abs(fused_run["iou"] - reference_run["iou"]) < 0.005, metrics
     assert abs(fused_run["depth_mae_cm"] - reference_run["depth_mae_cm"]) < 0.05, metrics
+
+
+def test_the_worked_examples_in_the_docstrings():
+    import doctest
+
+    from objnerf.train import render
+
+    result = doctest.testmod(render)
+    assert result.attempted >= 3 and result.failed == 0, result
