@@ -43,7 +43,12 @@ from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb
 from objnerf.train.render import OccupancyGrid, render_rays
 
 OCCUPANCY_UPDATE_EVERY = 16
-FIRST_GRID_UPDATES = (2, 4, 8)  # ours: before the grid prunes, a step marches every cell and costs ~10x
+# ours: the occupancy grid is updated after every one of the first steps, then every 16 (as
+# Instant-NGP). Before its first update a step marches every cell (~10x the samples), and while
+# the field changes fast, frequent updates let cells pruned too early come back: the bluebell's
+# stems (300 steps x 1024 rays) reached IoU 0.52 this way against 0.33 with updates at steps 2,
+# 4, 8 and every 16, and 0.43 with a 200-step warm-up marching every cell.
+GRID_UPDATE_EVERY_STEP_UNTIL = 64
 DEPTH_LOSS_MAX_TRANSMITTANCE = 1e-4  # the paper: depth supervises rays with T_N < 1e-4
 FIELD_ADAM = {"betas": (0.9, 0.99), "eps": 1e-15}  # Instant-NGP
 POSE_ADAM = {"betas": (0.9, 0.99), "eps": 1e-9}  # the paper
@@ -136,7 +141,6 @@ class Trainer:
         self.step_index = 0
         self.samples_seen = 0
         self.train_seconds = 0.0
-        self.first_grid_updates = FIRST_GRID_UPDATES
 
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
@@ -179,7 +183,7 @@ class Trainer:
         if cfg.optimize_extrinsics:
             self.pose_optimizer.step()
         self.step_index += 1
-        if self.step_index in self.first_grid_updates or self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
+        if self.step_index < GRID_UPDATE_EVERY_STEP_UNTIL or self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
             self.grid.update(self.field, self.generator)
         return loss.item(), out.n_samples
 
