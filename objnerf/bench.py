@@ -5,7 +5,8 @@ PyTorch reference, measured in one run on the same inputs.
   262144 random points, median of 5 repeats;
 - ``train_samples_per_s`` / ``train_rays_per_s``: full training steps (sampling, encoding, MLPs,
   compositing, backward, optimiser) at the paper's configuration with 4096 rays a step, median
-  over steps after a warm-up, on a small rendered cup dataset;
+  over steps after a warm-up, on a small rendered cup dataset; ``grid_update_s``: one refresh of
+  the occupancy grid, timed apart (after every one of the first 64 steps, then every 16th);
 - ``time_to_quality_s``: training wall seconds until the cup (hemisphere radius 0.6, 100
   training views, depth on) first reaches depth MAE <= 1 cm and IoU >= 0.95 on its test views,
   checked every ``check_every_s`` seconds of training up to ``budget_s``; null if never.
@@ -74,21 +75,29 @@ def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) ->
     return render_dataset(cfg)
 
 
-def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float]:
+def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float, float]:
+    """Median samples/s and rays/s of the optimisation step (sampling, encoding, MLPs,
+    compositing, backward, optimiser), and the median seconds of an occupancy-grid refresh,
+    timed apart: early in training it runs after every step, later after every 16th."""
     from objnerf.train.__main__ import Trainer, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.kernels={implementation}",
                             f"train.steps={warmup + steps}"])
-    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))  # the grid prunes from step 2: warm-up covers it
-    samples_per_s, rays_per_s = [], []
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    samples_per_s, rays_per_s, grid_seconds = [], [], []
     for step in range(warmup + steps):
         start = time.perf_counter()
-        _, samples = trainer.train_step()
+        _, samples = trainer.optimise()
         seconds = time.perf_counter() - start
+        trainer.step_index += 1
+        if trainer.grid_update_due():
+            start = time.perf_counter()
+            trainer.grid.update(trainer.field, trainer.generator)
+            grid_seconds.append(time.perf_counter() - start)
         if step >= warmup:
             samples_per_s.append(samples / seconds)
             rays_per_s.append(cfg.train.rays_per_step / seconds)
-    return statistics.median(samples_per_s), statistics.median(rays_per_s)
+    return statistics.median(samples_per_s), statistics.median(rays_per_s), statistics.median(grid_seconds)
 
 
 def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[float | None, list[dict]]:
@@ -121,15 +130,17 @@ def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[
 def run(cfg: DictConfig) -> dict:
     quick = cfg.quick
     data_root = Path(os.environ.get("OBJNERF_BENCH_DATA", "results/bench-data"))
-    result = {"machine": machine(), "encoding_points_per_s": {}, "train_samples_per_s": {}, "train_rays_per_s": {}}
+    result = {"machine": machine(), "encoding_points_per_s": {}, "train_samples_per_s": {}, "train_rays_per_s": {},
+              "grid_update_s": {}}
     for implementation, label in (("auto", "default"), ("reference", "reference")):
         result["encoding_points_per_s"][label] = encoding_throughput(implementation, repeats=3 if quick else 5)
     small = render_cup(data_root / "cup-160x120", 20, 2, 160, 120)
     steps, warmup = (5, 3) if quick else (15, 5)
     for implementation, label in (("auto", "default"), ("reference", "reference")):
-        samples, rays = train_step_throughput(small, implementation, steps, warmup)
+        samples, rays, grid = train_step_throughput(small, implementation, steps, warmup)
         result["train_samples_per_s"][label] = samples
         result["train_rays_per_s"][label] = rays
+        result["grid_update_s"][label] = grid
     result["time_to_quality_s"] = None
     if not quick:
         width, height = cfg.ttq_width, cfg.ttq_height
@@ -146,6 +157,8 @@ def table(result: dict) -> str:
     for key in ("encoding_points_per_s", "train_samples_per_s", "train_rays_per_s"):
         d, r = result[key]["default"], result[key]["reference"]
         rows.append(f"| {key} | {d:,.0f} | {r:,.0f} | {d / r:.1f}x |")
+    d, r = result["grid_update_s"]["default"], result["grid_update_s"]["reference"]
+    rows.append(f"| grid_update_s (not in the step) | {d:.3f} | {r:.3f} | {r / d:.1f}x |")
     ttq = result["time_to_quality_s"]
     rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.0f}'} | | |")
     return "\n".join(rows) + f"\n\nmachine: {result['machine']}"

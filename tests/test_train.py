@@ -335,3 +335,18 @@ def test_the_worked_examples_in_the_docstrings():
 
     result = doctest.testmod(render)
     assert result.attempted >= 3 and result.failed == 0, result
+
+
+@pytest.mark.slow
+def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch):
+    """The bench as a user runs it (quick: no time-to-quality). What it measures is not checked
+    here: speed belongs in the bench's output, not in a test."""
+    monkeypatch.setenv("OBJNERF_BENCH_DATA", str(tmp_path / "data"))
+    out = tmp_path / "bench.json"
+    result = run_stage("objnerf.bench", f"out={out}", "quick=true")
+    assert result.returncode == 0, result.stderr[-3000:]
+    bench = json.loads(out.read_text())
+    for key in ("encoding_points_per_s", "train_samples_per_s", "train_rays_per_s", "grid_update_s"):
+        assert set(bench[key]) == {"default", "reference"} and all(v > 0 for v in bench[key].values()), key
+    assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
+    assert "| train_samples_per_s |" in result.stdout

@@ -153,6 +153,18 @@ class Trainer:
 
     # -- one step ---------------------------------------------------------------------
     def train_step(self) -> tuple[float, int]:
+        """One optimisation step, then the occupancy grid's refresh when due; (loss, samples)."""
+        loss, samples = self.optimise()
+        self.step_index += 1
+        if self.grid_update_due():
+            self.grid.update(self.field, self.generator)
+        return loss, samples
+
+    def grid_update_due(self) -> bool:
+        return self.step_index < GRID_UPDATE_EVERY_STEP_UNTIL or self.step_index % OCCUPANCY_UPDATE_EVERY == 0
+
+    def optimise(self) -> tuple[float, int]:
+        """Sample rays, render, backpropagate the loss, step the optimisers."""
         cfg = self.cfg.train
         pick = torch.randint(len(self.pool), (cfg.rays_per_step,), generator=self.generator).to(self.device)
         camera = self.pool.camera[pick]
@@ -182,9 +194,6 @@ class Trainer:
         self.field_optimizer.step()
         if cfg.optimize_extrinsics:
             self.pose_optimizer.step()
-        self.step_index += 1
-        if self.step_index < GRID_UPDATE_EVERY_STEP_UNTIL or self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
-            self.grid.update(self.field, self.generator)
         return loss.item(), out.n_samples
 
     # -- checkpoints ------------------------------------------------------------------
