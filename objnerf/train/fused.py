@@ -37,7 +37,7 @@ def extension():
                     extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"], extra_ldflags=["-fopenmp"],
                     verbose=False)
     except Exception as err:  # a missing compiler must not stop training: the reference still works
-        warnings.warn(f"fused hash grid unavailable, using the plain PyTorch encoding ({type(err).__name__}: {err})")
+        warnings.warn(f"fused kernels unavailable, using the plain PyTorch references ({type(err).__name__}: {err})")
         return None
 
 
@@ -92,8 +92,8 @@ class HashGridFused(HashGridReference):
 def build() -> None:
     """``python -m objnerf.train.fused``: compile the extension now (the Makefile does this)."""
     if not available():
-        sys.exit("fused hash grid: build failed (the plain PyTorch encoding will be used)")
-    print(f"fused hash grid built in {BUILD_DIR}")
+        sys.exit("fused kernels: build failed (the plain PyTorch references will be used)")
+    print(f"fused kernels built in {BUILD_DIR}")
 
 
 if __name__ == "__main__":

@@ -102,7 +102,7 @@ class OccupancyGrid:
     Every ``update`` decays each cell's density estimate by 0.95 and raises it to the field's
     density at a random point of the cell; a cell is occupied while its estimate, as opacity over
     one step, exceeds 0.01 (or the mean estimate, if that is lower, so a young field keeps
-    cells). During warm-up every cell counts as occupied.
+    cells). Until its first update every cell counts as occupied.
     """
 
     def __init__(self, aabb: torch.Tensor, resolution: int, step: float, device: torch.device):
