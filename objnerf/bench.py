@@ -89,10 +89,8 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
         start = time.perf_counter()
         _, samples = trainer.optimise()
         seconds = time.perf_counter() - start
-        trainer.step_index += 1
-        if trainer.grid_update_due():
-            start = time.perf_counter()
-            trainer.grid.update(trainer.field, trainer.generator)
+        start = time.perf_counter()
+        if trainer.finish_step():
             grid_seconds.append(time.perf_counter() - start)
         if step >= warmup:
             samples_per_s.append(samples / seconds)

@@ -155,13 +155,16 @@ class Trainer:
     def train_step(self) -> tuple[float, int]:
         """One optimisation step, then the occupancy grid's refresh when due; (loss, samples)."""
         loss, samples = self.optimise()
-        self.step_index += 1
-        if self.grid_update_due():
-            self.grid.update(self.field, self.generator)
+        self.finish_step()
         return loss, samples
 
-    def grid_update_due(self) -> bool:
-        return self.step_index < GRID_UPDATE_EVERY_STEP_UNTIL or self.step_index % OCCUPANCY_UPDATE_EVERY == 0
+    def finish_step(self) -> bool:
+        """Count the step and refresh the occupancy grid when due; True if it was refreshed."""
+        self.step_index += 1
+        if self.step_index < GRID_UPDATE_EVERY_STEP_UNTIL or self.step_index % OCCUPANCY_UPDATE_EVERY == 0:
+            self.grid.update(self.field, self.generator)
+            return True
+        return False
 
     def optimise(self) -> tuple[float, int]:
         """Sample rays, render, backpropagate the loss, step the optimisers."""

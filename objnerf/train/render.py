@@ -214,7 +214,7 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     if len(ray_indices):
         sigmas, colours = field(samples.positions(origins, directions), directions[ray_indices],
                                 precomputed=Precomputed(encoded) if encoded is not None else None)
-    else:  # nothing to evaluate; keep the graph so backward still works
+    else:  # every candidate sample lay in empty cells
         sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
     weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
     colour = sum_by_ray(weights[:, None] * colours, ray_indices, n_rays) + final[:, None] * background
