@@ -276,11 +276,74 @@ def test_fused_encoding_matches_the_reference(features: int, random_points: int)
     assert relative(p_fast.grad, p_ref.grad) <= 1e-5
 
 
-def test_reusing_the_early_termination_encoding_changes_nothing():
-    """The training pass takes the kept samples' encoding from the no-grad pass (fused path):
-    outputs and every gradient must be those of encoding again."""
+def _mlp_outputs_and_grads(mlp, blocks, upstream):
+    """Output, input-block gradients and weight gradients of ``mlp(*blocks)``."""
+    mlp.zero_grad()
+    blocks = [b.detach().clone().requires_grad_(True) for b in blocks]
+    out = mlp(*blocks)
+    (out * upstream).sum().backward()
+    return [out.detach()] + [b.grad for b in blocks] + [p.grad.clone() for p in mlp.parameters()]
+
+
+def test_mlp_explicit_backward_in_float64_against_autograd():
+    """The MLP's hand-written backward (``objnerf/train/mlp.py``), run in float64 on an input
+    given as two column blocks: autograd's float64 gradients of the concatenated input (up to
+    the float32 weights and outputs)."""
+    from objnerf.train.mlp import BiasFreeMLP
+
+    torch.manual_seed(0)
+    mlp = BiasFreeMLP([31, 64, 64, 3], torch.float64)
+    wide = BiasFreeMLP([31, 64, 64, 3]).double()
+    wide.load_state_dict(mlp.state_dict())
+    x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
+    got = _mlp_outputs_and_grads(mlp, [x[:, :15], x[:, 15:]], upstream)
+    expected = _mlp_outputs_and_grads(wide, [x.double()], upstream.double())
+    expected[1:2] = [expected[1][:, :15], expected[1][:, 15:]]
+    assert all(g.dtype == torch.float32 for g in got) and len(got) == len(expected)
+    for g, e in zip(got, expected):
+        assert float((g.double() - e).norm() / e.norm()) <= 1e-6
+    # a block without grad gets none, and the others are unchanged
+    view = x[:, 15:].clone()
+    features = x[:, :15].clone().requires_grad_(True)
+    (mlp(features, view) * upstream).sum().backward()
+    assert view.grad is None and torch.allclose(features.grad, got[1])
+
+
+def test_mlp_in_bfloat16_against_a_float64_emulation():
+    """The bfloat16 MLP against the same equations in float64 with the same values rounded to
+    bfloat16 (each layer's input, output and weights; the gradients as they are stored). Against
+    exact float64 the gradients differ by a few percent: pre-activations within bfloat16 rounding
+    of zero flip their ReLU."""
+    from objnerf.train.mlp import BiasFreeMLP
+
+    def bf16(t):
+        return t.to(torch.bfloat16).double()
+
+    torch.manual_seed(0)
+    mlp = BiasFreeMLP([31, 64, 64, 3], torch.bfloat16)
+    x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
+    got = _mlp_outputs_and_grads(mlp, [x], upstream)
+
+    weights = [bf16(m.weight.detach()) for m in mlp if isinstance(m, torch.nn.Linear)]
+    hidden = [bf16(x)]
+    for w in weights[:-1]:
+        hidden.append(bf16(torch.relu(hidden[-1] @ w.T)))
+    out = bf16(hidden[-1] @ weights[-1].T)
+    grad, grad_weights = bf16(upstream), [None] * 3
+    for layer in (2, 1, 0):
+        grad_weights[layer] = bf16(grad.T @ hidden[layer])
+        grad = bf16(grad @ weights[layer])
+        if layer:
+            grad = grad * (hidden[layer] > 0)
+    for g, e in zip(got, [out, grad] + grad_weights):
+        assert float((g.double() - e).norm() / e.norm()) <= 1e-3
+
+
+def test_reusing_the_density_pass_changes_nothing():
+    """The training pass takes the kept samples' encoding and density-MLP activations from the
+    no-grad early-termination pass (fused path): outputs and every gradient must be those of
+    computing them again."""
     from objnerf.train.field import ObjectField
-    from objnerf.train.fused import Precomputed
 
     torch.manual_seed(0)
     config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
@@ -291,20 +354,27 @@ def test_reusing_the_early_termination_encoding_changes_nothing():
     directions = torch.nn.functional.normalize(torch.randn(3000, 3), dim=-1)
     upstream = torch.randn(3000, 4)
 
-    def outputs_and_grads(precomputed):
+    def outputs_and_grads(reuse):
         field.zero_grad()
         positions.grad = None
-        sigma, rgb = field(positions, directions, precomputed=precomputed)
+        sigma, rgb = field(positions, directions, reuse=reuse)
         (torch.cat([sigma[:, None], rgb], dim=1) * upstream).sum().backward()
         return [sigma.detach(), rgb.detach(), positions.grad.clone()] + [p.grad.clone() for p in field.parameters()]
 
+    # the first pass of a process sometimes rounds exp differently on one thread (seen on the
+    # float32 path too, after other tests ran): compare passes after it
+    outputs_and_grads(None)
     fresh = outputs_and_grads(None)
-    _, encoded = field.density_and_encoding(positions.detach())
-    reused = outputs_and_grads(Precomputed(encoded))
+    sigma, density_pass = field.density_pass(positions.detach())
+    assert torch.equal(sigma, fresh[0])
+    reused = outputs_and_grads(density_pass.subset(torch.ones(3000, dtype=torch.bool)))
     for a, b in zip(fresh, reused):
         assert torch.equal(a, b)
+    keep = torch.arange(3000) % 3 == 0
+    kept = density_pass.subset(keep)
+    assert torch.equal(kept.encoding.features, density_pass.encoding.features[keep])
     with pytest.raises(ValueError, match="do not match"):
-        field(positions, directions, precomputed=Precomputed(encoded[:10]))
+        field(positions, directions, reuse=kept)
 
 
 def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, tmp_path: Path):

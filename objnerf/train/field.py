@@ -11,10 +11,14 @@ Positions are world metres; the field normalises them into the object's loose bo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
+from objnerf.train.fused import Precomputed
+from objnerf.train.mlp import BiasFreeMLP, MLPActivations, fast_bfloat16_here
 
 
 class TruncExp(torch.autograd.Function):
@@ -84,35 +88,61 @@ class ObjectField(nn.Module):
         self.fused = fused_kernels_here(kernels)  # rendering marches with the fused kernel too
         self.encoding = make_encoding(grid, "fused" if self.fused else "reference")
         # no biases, as in tiny-cuda-nn's fully fused MLP (also 20 % faster here: addmm copies the
-        # bias into every output row before the product)
-        self.density_net = nn.Sequential(nn.Linear(self.encoding.output_dim, hidden, bias=False), nn.ReLU(inplace=True),
-                                         nn.Linear(hidden, 16, bias=False))
-        self.colour_net = nn.Sequential(nn.Linear(15 + 16, hidden, bias=False), nn.ReLU(inplace=True),
-                                        nn.Linear(hidden, hidden, bias=False), nn.ReLU(inplace=True), nn.Linear(hidden, 3, bias=False))
+        # bias into every output row before the product); bfloat16 products where AMX makes
+        # them several times faster, with the fused kernels (the reference stays float32)
+        mlp_dtype = torch.bfloat16 if self.fused and fast_bfloat16_here() else torch.float32
+        self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype)
+        self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype)
 
     def normalise(self, positions: torch.Tensor) -> torch.Tensor:
         """World metres -> the unit cube of the loose box (clamped onto it)."""
         return ((positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
 
-    def encode(self, positions: torch.Tensor, precomputed=None) -> torch.Tensor:
-        return self.encoding(self.normalise(positions), precomputed)
+    def encode(self, positions: torch.Tensor, reuse: "DensityPass | None" = None) -> torch.Tensor:
+        return self.encoding(self.normalise(positions), reuse.encoding if reuse is not None else None)
 
-    def geometry(self, positions: torch.Tensor, precomputed=None) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.density_net(self.encode(positions, precomputed))
-        return TruncExp.apply(out[:, 0]), out[:, 1:]
+    def geometry(self, positions: torch.Tensor, reuse: "DensityPass | None" = None) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.density_net(self.encode(positions, reuse), reuse=reuse.density_net if reuse is not None else None)
+        # contiguous: exp over a strided column rounds some rows differently from call to call
+        return TruncExp.apply(out[:, 0].contiguous()), out[:, 1:]
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         return self.geometry(positions)[0]
 
     @torch.no_grad()
-    def density_and_encoding(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``sigma`` at ``positions`` and their encoding, to be passed back as ``precomputed``."""
+    def density_pass(self, positions: torch.Tensor) -> tuple[torch.Tensor, "DensityPass"]:
+        """``sigma`` at ``positions`` without grad, and what was computed for it, to be passed
+        back as ``reuse`` (after :meth:`DensityPass.subset`)."""
         encoded = self.encode(positions)
-        return torch.exp(self.density_net(encoded)[:, 0]), encoded
+        kept = self.density_net.forward_keeping(encoded)
+        out = kept.output if kept is not None else self.density_net(encoded)
+        return torch.exp(out[:, 0].contiguous()), DensityPass(Precomputed(encoded), kept)
 
-    def forward(self, positions: torch.Tensor, directions: torch.Tensor, precomputed=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``sigma`` (N) and ``rgb`` (N x 3) at world ``positions`` seen along unit ``directions``;
-        ``precomputed``: the encoding of these positions, from :meth:`density_and_encoding`."""
-        sigma, features = self.geometry(positions, precomputed)
-        rgb = torch.sigmoid(self.colour_net(torch.cat([features, spherical_harmonics_deg3(directions)], dim=-1)))
+    def forward(self, positions: torch.Tensor, directions: torch.Tensor, reuse: "DensityPass | None" = None,
+                ray_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sigma`` (N) and ``rgb`` (N x 3) at world ``positions`` seen along unit ``directions``
+        (N x 3; or, with ``ray_indices``, R x 3, one per ray, and position ``i`` lies on ray
+        ``ray_indices[i]``: the direction is then encoded once per ray). ``reuse``: the
+        :meth:`density_pass` of these very positions (fused kernels: the encoding and the
+        density MLP are not computed again; gradients are the same)."""
+        sigma, features = self.geometry(positions, reuse)
+        view = spherical_harmonics_deg3(directions)
+        if ray_indices is not None:
+            view = view[ray_indices]
+        rgb = torch.sigmoid(self.colour_net(features, view))
         return sigma, rgb
+
+
+@dataclass
+class DensityPass:
+    """What a no-grad density pass computed, row by row: the encoding, and the density MLP's
+    activations (None on the plain float32 path, which computes them again)."""
+
+    encoding: Precomputed
+    density_net: MLPActivations | None
+
+    def subset(self, keep: torch.Tensor) -> "DensityPass":
+        if bool(keep.all()):  # early in training nothing is dropped: skip the copies
+            return self
+        return DensityPass(Precomputed(self.encoding.features[keep]),
+                           self.density_net.subset(keep) if self.density_net is not None else None)

@@ -22,8 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from objnerf.train import fused
-from objnerf.train.field import ObjectField
-from objnerf.train.fused import Precomputed
+from objnerf.train.field import DensityPass, ObjectField
 
 EARLY_STOP_TRANSMITTANCE = 1e-4
 
@@ -179,17 +178,18 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
 
 @torch.no_grad()
 def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor,
-                    directions: torch.Tensor) -> tuple[RaySamples, torch.Tensor | None]:
+                    directions: torch.Tensor) -> tuple[RaySamples, DensityPass | None]:
     """Drop samples after a ray's transmittance fell below ``EARLY_STOP_TRANSMITTANCE``, using a
     no-grad density pass (their weights are negligible, so they need no gradient). Also returns
-    the kept samples' encoding, for the training pass to reuse (None if nothing was evaluated)."""
+    that pass for the kept samples, for the training pass to reuse (None if nothing was
+    evaluated)."""
     if not len(samples.ray_indices):
         return samples, None
-    sigmas, encoded = field.density_and_encoding(samples.positions(origins, directions))
+    sigmas, density_pass = field.density_pass(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
     transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
     keep = transmittance_before > EARLY_STOP_TRANSMITTANCE
-    return samples.subset(keep), encoded[keep]
+    return samples.subset(keep), density_pass.subset(keep)
 
 
 @dataclass
@@ -207,13 +207,13 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
     background compositing)."""
     samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter, use_fused=field.fused)
-    encoded = None
+    density_pass = None
     if early_stop:
-        samples, encoded = terminate_early(field, samples, origins, directions)
+        samples, density_pass = terminate_early(field, samples, origins, directions)
     n_rays, ray_indices = len(origins), samples.ray_indices
     if len(ray_indices):
-        sigmas, colours = field(samples.positions(origins, directions), directions[ray_indices],
-                                precomputed=Precomputed(encoded) if encoded is not None else None)
+        sigmas, colours = field(samples.positions(origins, directions), directions, reuse=density_pass,
+                                ray_indices=ray_indices)
     else:  # every candidate sample lay in empty cells
         sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
     weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)

@@ -1,0 +1,176 @@
+"""The field's small MLPs: linear layers without biases and ReLU between them (tiny-cuda-nn's
+fully fused MLP), with an explicit backward so that they can run in bfloat16 on CPUs with
+Intel AMX, where a bfloat16 product of these shapes is 5 to 10 times faster than a float32 one.
+
+For layers ``W_1 .. W_L`` (each ``out x in``) and input ``x``:
+
+    h_0 = x,   z_l = h_{l-1} W_l^T,   h_l = relu(z_l),   output = z_L
+
+and, with ``g_L = dLoss/d output``:
+
+    dLoss/dW_l = g_l^T h_{l-1},   g_{l-1} = (g_l W_l) * [h_{l-1} > 0]   (l > 1; g_0 = g_1 W_1)
+
+In bfloat16 the products accumulate in float32 inside oneDNN; what is rounded to bfloat16 is
+each layer's input, output and weights (8 significant bits, as tiny-cuda-nn's half precision
+rounds to 11). The output and the gradients returned are float32. Master weights, gradients and
+the optimiser stay float32.
+
+>>> torch.manual_seed(0) and None
+>>> mlp = BiasFreeMLP([4, 8, 2], compute_dtype=torch.float64)
+>>> x = torch.randn(3, 4)
+>>> wide = torch.relu(x.double() @ mlp[0].weight.double().T) @ mlp[2].weight.double().T
+>>> bool(torch.allclose(mlp(x).double(), wide, atol=1e-6))
+True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+def fast_bfloat16_here() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AMX tiles, through oneDNN)."""
+    check = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return bool(check and check() and torch.backends.mkldnn.is_available())
+
+
+def linear_relu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``relu(x W^T)``; on the CPU in one oneDNN call, the ReLU applied to each output block
+    while it is in cache (a separate ReLU pass over bfloat16 costs as much as the product)."""
+    if x.device.type == "cpu" and x.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
+        return torch.ops.mkldnn._linear_pointwise(x, weight, None, "relu", [], "")
+    return torch.relu_(x @ weight.T)
+
+
+def padded_rows(n: int) -> int:
+    """``n`` rounded up to a multiple of a sixteenth of its power of two (at most 6 % more).
+
+    oneDNN builds a kernel for every new matrix shape (a few ms: a product of 190 k rows took 3
+    ms with its shape seen before, 9 ms with a new one), and every training step has its own
+    sample count; rounded, the shapes repeat. Padding rows are zero and change nothing: without
+    biases a zero row stays zero through every layer and adds nothing to a weight gradient.
+
+    >>> [padded_rows(n) for n in (0, 1, 100, 1000, 190000)]
+    [0, 16, 112, 1024, 196608]
+    """
+    if n == 0:
+        return 0
+    granule = max(16, 1 << max(0, (n - 1).bit_length() - 4))
+    return -(-n // granule) * granule
+
+
+def _zero_padded(parts: list[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
+    """The column blocks ``parts`` (same rows) side by side in ``dtype``, with zero rows
+    appended up to :func:`padded_rows`: one copy, whatever the parts' dtypes."""
+    n = len(parts[0])
+    out = parts[0].new_empty((padded_rows(n), sum(p.shape[1] for p in parts)), dtype=dtype)
+    column = 0
+    for part in parts:
+        out[:n, column:column + part.shape[1]] = part
+        column += part.shape[1]
+    out[n:] = 0
+    return out
+
+
+@dataclass
+class MLPActivations:
+    """A forward pass kept for reuse: each layer's input ``h_0 .. h_{L-1}`` (compute dtype, zero
+    rows padded to :func:`padded_rows`) and the output (``n`` rows)."""
+
+    hidden: list[torch.Tensor]
+    output: torch.Tensor
+
+    def subset(self, keep: torch.Tensor) -> "MLPActivations":
+        """The rows where ``keep`` (a mask over the ``n`` rows) is true."""
+        n = len(self.output)
+        return MLPActivations([_zero_padded([h[:n][keep]], h.dtype) for h in self.hidden], self.output[keep])
+
+
+def forward_activations(inputs: list[torch.Tensor], weights: list[torch.Tensor],
+                        compute_dtype: torch.dtype) -> MLPActivations:
+    """The forward pass in ``compute_dtype`` (module docstring) of the input made of the column
+    blocks ``inputs``, keeping every layer's input."""
+    weights = [w.to(compute_dtype) for w in weights]
+    hidden = [_zero_padded(inputs, compute_dtype)]
+    for w in weights[:-1]:
+        hidden.append(linear_relu(hidden[-1], w))
+    out = (hidden[-1] @ weights[-1].T)[:len(inputs[0])]
+    # float32 out of bfloat16 products: the output feeds exp and sigmoid
+    return MLPActivations(hidden, out.to(torch.promote_types(inputs[0].dtype, torch.float32)))
+
+
+class _BiasFreeMLPFunction(torch.autograd.Function):
+    """Inputs: ``compute_dtype``, ``reuse`` (this very forward, made earlier without grad: its
+    values are used, not the inputs'), the number of input blocks, the blocks, the weights."""
+
+    @staticmethod
+    def forward(ctx, compute_dtype, reuse, n_inputs, *tensors):
+        inputs, weights = list(tensors[:n_inputs]), list(tensors[n_inputs:])
+        activations = reuse if reuse is not None else forward_activations(inputs, weights, compute_dtype)
+        ctx.save_for_backward(*activations.hidden, *(w.to(compute_dtype) for w in weights))
+        ctx.n_layers, ctx.n_rows = len(weights), len(inputs[0])
+        ctx.input_blocks = [(x.shape[1], x.dtype) for x in inputs]
+        return activations.output
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        saved = ctx.saved_tensors
+        hidden, weights = saved[:ctx.n_layers], saved[ctx.n_layers:]
+        input_needs_grad = ctx.needs_input_grad[3:3 + len(ctx.input_blocks)]
+        grad = _zero_padded([grad_out], weights[0].dtype)
+        grad_weights = [None] * ctx.n_layers
+        for layer in reversed(range(1, ctx.n_layers)):
+            grad_weights[layer] = (grad.T @ hidden[layer]).float()  # the master weights are float32
+            grad = torch.ops.aten.threshold_backward(grad @ weights[layer], hidden[layer], 0.0)  # ReLU: h > 0
+        grad_weights[0] = (grad.T @ hidden[0]).float()
+        grad_inputs, column = [], 0
+        for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
+            # only the blocks that need it: the colour MLP's view-direction block does not
+            block = grad @ weights[0][:, column:column + width] if needed else None
+            grad_inputs.append(block[:ctx.n_rows].to(dtype) if needed else None)
+            column += width
+        return (None, None, None, *grad_inputs, *grad_weights)
+
+
+class BiasFreeMLP(nn.Sequential):
+    """``Linear(no bias), ReLU, ..., Linear(no bias)`` over ``widths``, applied to the column
+    blocks it is given side by side (``mlp(a, b)`` is ``mlp(torch.cat([a, b], 1))``).
+
+    ``compute_dtype``: float32 runs the plain ``nn.Sequential`` (the reference); another dtype
+    (bfloat16 on AMX CPUs) runs :class:`_BiasFreeMLPFunction` in it, for CPU inputs: the blocks
+    are copied once, straight into its padded compute-dtype input. Outputs are float32 (float64
+    for float64 inputs). The parameters are the same either way (``0.weight``, ``2.weight``, ...).
+    """
+
+    def __init__(self, widths: list[int], compute_dtype: torch.dtype = torch.float32):
+        layers: list[nn.Module] = []
+        for i, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
+            if i:
+                layers.append(nn.ReLU(inplace=True))
+            layers.append(nn.Linear(fan_in, fan_out, bias=False))
+        super().__init__(*layers)
+        self.compute_dtype = compute_dtype
+
+    def mixed_precision(self, x: torch.Tensor) -> bool:
+        return self.compute_dtype != torch.float32 and x.device.type == "cpu"
+
+    def weights(self) -> list[torch.Tensor]:
+        return [m.weight for m in self if isinstance(m, nn.Linear)]
+
+    @torch.no_grad()
+    def forward_keeping(self, *inputs: torch.Tensor) -> MLPActivations | None:
+        """The forward pass without grad, kept to be passed back as ``reuse`` on the same rows;
+        None on the plain path, which recomputes instead."""
+        if not self.mixed_precision(inputs[0]):
+            return None
+        return forward_activations(list(inputs), self.weights(), self.compute_dtype)
+
+    def forward(self, *inputs: torch.Tensor, reuse: MLPActivations | None = None) -> torch.Tensor:
+        if not self.mixed_precision(inputs[0]):
+            return super().forward(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
+        if reuse is not None and len(reuse.output) != len(inputs[0]):
+            raise ValueError(f"reused activations have {len(reuse.output)} rows, the input {len(inputs[0])}")
+        return _BiasFreeMLPFunction.apply(self.compute_dtype, reuse, len(inputs), *inputs, *self.weights())
