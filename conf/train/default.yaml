@@ -12,7 +12,7 @@ samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / th
 occupancy_resolution: 32      # cells per side of the occupancy grid over the loose box
 checkpoint_every: 250
 device: auto             # auto: cuda when available, else cpu
-kernels: auto            # hash encoding and ray marcher: auto = the fused CPU kernels where they build; reference = plain PyTorch
+kernels: auto            # auto = the fused CPU kernels (hash encoding, ray marcher) where they build, MLPs in bfloat16 where the CPU has AMX; fused = the same, the kernels required; reference = plain float32 PyTorch
 field:
   levels: 16             # the paper's Table I
   log2_table_size: 19

@@ -4,7 +4,9 @@
   truncated exponential), the other 15 are geometry features for the colour MLP;
 - colour MLP: the 15 features and the view direction in real spherical harmonics up to degree 3
   (16 values), two hidden layers of 64, sigmoid RGB;
-- no biases in either MLP, as in tiny-cuda-nn's fully fused MLP.
+- no biases in either MLP, as in tiny-cuda-nn's fully fused MLP; with the fused kernels on a
+  CPU with AMX, both run in bfloat16 (``objnerf/train/mlp.py``), as tiny-cuda-nn runs them in
+  half precision.
 
 Positions are world metres; the field normalises them into the object's loose box.
 """
@@ -56,9 +58,10 @@ KERNELS = ("auto", "fused", "reference")
 
 
 def fused_kernels_here(kernels: str) -> bool:
-    """Whether to use the fused CPU kernels (hash encoding, ray marcher). ``auto``: when they
-    build here; ``fused``: required; ``reference``: never, plain PyTorch throughout. The fused
-    ones fall back to the reference by themselves on CUDA tensors."""
+    """Whether to use the fused CPU kernels (hash encoding, ray marcher; with them, bfloat16 MLPs
+    where the CPU has AMX). ``auto``: when they build here; ``fused``: required; ``reference``:
+    never, plain float32 PyTorch throughout. The fused ones fall back to the reference by
+    themselves on CUDA tensors."""
     if kernels not in KERNELS:
         raise ValueError(f"unknown kernels {kernels!r}; allowed: {', '.join(KERNELS)}")
     if kernels == "reference":
