@@ -7,6 +7,8 @@ PyTorch reference, measured in one run on the same inputs.
   compositing, backward, optimiser) at the paper's configuration with 4096 rays a step, median
   over steps after a warm-up, on a small rendered cup dataset; ``grid_update_s``: one refresh of
   the occupancy grid, timed apart (after every one of the first 64 steps, then every 16th);
+- ``mlp_bfloat16_speedup``: the default step with bfloat16 MLPs over the same with float32
+  MLPs, alternating step by step on one trainer (null without AMX);
 - ``time_to_quality_s``: training wall seconds until the cup (hemisphere radius 0.6, 100
   training views, depth on) first reaches depth MAE <= 1 cm and IoU >= 0.95 on its test views,
   checked every ``check_every_s`` seconds of training up to ``budget_s``; null if never.
@@ -98,6 +100,32 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
     return statistics.median(samples_per_s), statistics.median(rays_per_s), statistics.median(grid_seconds)
 
 
+def mlp_bfloat16_speedup(data: Path, steps: int, warmup: int) -> float | None:
+    """Training-step samples/s with bfloat16 MLPs over float32 MLPs, measured on one trainer
+    alternating the two step by step, so the machine's drift cancels; None where the MLPs run
+    in float32 anyway (no AMX)."""
+    from objnerf.train.__main__ import Trainer, prepare
+
+    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={warmup + 2 * steps}"])
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    networks = (trainer.field.density_net, trainer.field.colour_net)
+    fast_dtype = networks[0].compute_dtype
+    if fast_dtype == torch.float32:
+        return None
+    rates: dict[torch.dtype, list[float]] = {torch.float32: [], fast_dtype: []}
+    for step in range(warmup + 2 * steps):
+        dtype = (torch.float32, fast_dtype)[step % 2]
+        for network in networks:
+            network.compute_dtype = dtype
+        start = time.perf_counter()
+        _, samples = trainer.optimise()
+        seconds = time.perf_counter() - start
+        trainer.finish_step()
+        if step >= warmup:
+            rates[dtype].append(samples / seconds)
+    return statistics.median(rates[fast_dtype]) / statistics.median(rates[torch.float32])
+
+
 def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[float | None, list[dict]]:
     """Training seconds until the test-view metrics first meet the targets (None if not within
     ``budget_s``), and every check made on the way."""
@@ -139,6 +167,7 @@ def run(cfg: DictConfig) -> dict:
         result["train_samples_per_s"][label] = samples
         result["train_rays_per_s"][label] = rays
         result["grid_update_s"][label] = grid
+    result["mlp_bfloat16_speedup"] = mlp_bfloat16_speedup(small, steps, warmup)
     result["time_to_quality_s"] = None
     if not quick:
         width, height = cfg.ttq_width, cfg.ttq_height
@@ -157,6 +186,8 @@ def table(result: dict) -> str:
         rows.append(f"| {key} | {d:,.0f} | {r:,.0f} | {d / r:.1f}x |")
     d, r = result["grid_update_s"]["default"], result["grid_update_s"]["reference"]
     rows.append(f"| grid_update_s (not in the step) | {d:.3f} | {r:.3f} | {r / d:.1f}x |")
+    speedup = result["mlp_bfloat16_speedup"]
+    rows.append(f"| mlp_bfloat16_speedup (same trainer, alternating) | {'n/a' if speedup is None else f'{speedup:.2f}x'} | | |")
     ttq = result["time_to_quality_s"]
     rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.0f}'} | | |")
     return "\n".join(rows) + f"\n\nmachine: {result['machine']}"

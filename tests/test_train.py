@@ -420,3 +420,9 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
         assert set(bench[key]) == {"default", "reference"} and all(v > 0 for v in bench[key].values()), key
     assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
     assert "| train_samples_per_s |" in result.stdout
+    from objnerf.train.field import fused_kernels_here
+    from objnerf.train.mlp import fast_bfloat16_here
+
+    speedup = bench["mlp_bfloat16_speedup"]  # null where the MLPs run in float32 anyway
+    assert (speedup is None) == (not (fused_kernels_here("auto") and fast_bfloat16_here()))
+    assert speedup is None or speedup > 0
