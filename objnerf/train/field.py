@@ -106,8 +106,7 @@ class ObjectField(nn.Module):
 
     def geometry(self, positions: torch.Tensor, reuse: "DensityPass | None" = None) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.density_net(self.encode(positions, reuse), reuse=reuse.density_net if reuse is not None else None)
-        # contiguous: exp over a strided column rounds some rows differently from call to call
-        return TruncExp.apply(out[:, 0].contiguous()), out[:, 1:]
+        return TruncExp.apply(out[:, 0]), out[:, 1:]
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         return self.geometry(positions)[0]
@@ -119,7 +118,7 @@ class ObjectField(nn.Module):
         encoded = self.encode(positions)
         kept = self.density_net.forward_keeping(encoded)
         out = kept.output if kept is not None else self.density_net(encoded)
-        return torch.exp(out[:, 0].contiguous()), DensityPass(Precomputed(encoded), kept)
+        return torch.exp(out[:, 0]), DensityPass(Precomputed(encoded), kept)
 
     def forward(self, positions: torch.Tensor, directions: torch.Tensor, reuse: "DensityPass | None" = None,
                 ray_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
