@@ -77,6 +77,18 @@ def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) ->
     return render_dataset(cfg)
 
 
+def timed_step(trainer) -> tuple[int, float, float | None]:
+    """One training step: its samples, the seconds of its optimisation (sampling, encoding, MLPs,
+    compositing, backward, optimiser), and those of the occupancy-grid refresh after it (None
+    when none was due)."""
+    start = time.perf_counter()
+    _, samples = trainer.optimise()
+    seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    refreshed = trainer.finish_step()
+    return samples, seconds, (time.perf_counter() - start) if refreshed else None
+
+
 def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float, float]:
     """Median samples/s and rays/s of the optimisation step (sampling, encoding, MLPs,
     compositing, backward, optimiser), and the median seconds of an occupancy-grid refresh,
@@ -88,12 +100,9 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
     samples_per_s, rays_per_s, grid_seconds = [], [], []
     for step in range(warmup + steps):
-        start = time.perf_counter()
-        _, samples = trainer.optimise()
-        seconds = time.perf_counter() - start
-        start = time.perf_counter()
-        if trainer.finish_step():
-            grid_seconds.append(time.perf_counter() - start)
+        samples, seconds, grid = timed_step(trainer)
+        if grid is not None:
+            grid_seconds.append(grid)
         if step >= warmup:
             samples_per_s.append(samples / seconds)
             rays_per_s.append(cfg.train.rays_per_step / seconds)
@@ -117,10 +126,7 @@ def mlp_bfloat16_speedup(data: Path, steps: int, warmup: int) -> float | None:
         dtype = (torch.float32, fast_dtype)[step % 2]
         for network in networks:
             network.compute_dtype = dtype
-        start = time.perf_counter()
-        _, samples = trainer.optimise()
-        seconds = time.perf_counter() - start
-        trainer.finish_step()
+        samples, seconds, _ = timed_step(trainer)
         if step >= warmup:
             rates[dtype].append(samples / seconds)
     return statistics.median(rates[fast_dtype]) / statistics.median(rates[torch.float32])

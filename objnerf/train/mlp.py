@@ -108,9 +108,10 @@ class _BiasFreeMLPFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, compute_dtype, reuse, n_inputs, *tensors):
-        inputs, weights = list(tensors[:n_inputs]), list(tensors[n_inputs:])
+        inputs = list(tensors[:n_inputs])
+        weights = [w.to(compute_dtype) for w in tensors[n_inputs:]]  # once: the backward uses them too
         activations = reuse if reuse is not None else forward_activations(inputs, weights, compute_dtype)
-        ctx.save_for_backward(*activations.hidden, *(w.to(compute_dtype) for w in weights))
+        ctx.save_for_backward(*activations.hidden, *weights)
         ctx.n_layers, ctx.n_rows = len(weights), len(inputs[0])
         ctx.input_blocks = [(x.shape[1], x.dtype) for x in inputs]
         return activations.output
