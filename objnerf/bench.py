@@ -29,8 +29,8 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
-from objnerf import io
-from objnerf.cli import compose, stage_main
+from objnerf import io, provenance
+from objnerf.cli import compose, plain, stage_main
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.field import make_encoding
 
@@ -39,21 +39,17 @@ TTQ_MAE_CM, TTQ_IOU = 1.0, 0.95
 
 
 def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = provenance.cpu_model()
     gpu = f", CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}{gpu}, {platform.system()} {platform.machine()}"
 
 
 def encoding_throughput(implementation: str, repeats: int) -> float:
+    """Points/s of the hash encoding's forward + backward, built from the composed default
+    config (``conf/train/default.yaml``: the paper's Table I)."""
     torch.manual_seed(0)
-    encoding = make_encoding(HashGridConfig(), implementation)
+    field_config = compose("train", ["data=unused", "object=unused", "out_dir=unused"]).train.field
+    encoding = make_encoding(HashGridConfig(**plain(field_config)), implementation)
     points = torch.rand(ENCODING_POINTS, 3, generator=torch.Generator().manual_seed(1))
     upstream = torch.randn(ENCODING_POINTS, encoding.output_dim, generator=torch.Generator().manual_seed(2))
     times = []
@@ -93,7 +89,7 @@ def train_step_throughput(data: Path, implementation: str, steps: int, warmup: i
     """Median samples/s and rays/s of the optimisation step (sampling, encoding, MLPs,
     compositing, backward, optimiser), and the median seconds of an occupancy-grid refresh,
     timed apart: early in training it runs after every step, later after every 16th."""
-    from objnerf.train.__main__ import Trainer, prepare
+    from objnerf.train.trainer import Trainer, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.kernels={implementation}",
                             f"train.steps={warmup + steps}"])
@@ -113,7 +109,7 @@ def mlp_bfloat16_speedup(data: Path, steps: int, warmup: int) -> float | None:
     """Training-step samples/s with bfloat16 MLPs over float32 MLPs, measured on one trainer
     alternating the two step by step, so the machine's drift cancels; None where the MLPs run
     in float32 anyway (no AMX)."""
-    from objnerf.train.__main__ import Trainer, prepare
+    from objnerf.train.trainer import Trainer, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={warmup + 2 * steps}"])
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
@@ -135,7 +131,8 @@ def mlp_bfloat16_speedup(data: Path, steps: int, warmup: int) -> float | None:
 def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[float | None, list[dict]]:
     """Training seconds until the test-view metrics first meet the targets (None if not within
     ``budget_s``), and every check made on the way."""
-    from objnerf.train.__main__ import Trainer, evaluate, prepare
+    from objnerf.train.evaluate import evaluate_run
+    from objnerf.train.trainer import Trainer, prepare
 
     cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.depth=true",
                             "eval.previews=0"])
@@ -148,7 +145,7 @@ def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[
         if trained >= next_check:
             next_check += check_every_s
             with tempfile.TemporaryDirectory() as scratch:
-                metrics = evaluate(cfg, trainer, Path(scratch))
+                metrics = evaluate_run(cfg, trainer, Path(scratch))
             checks.append({"train_seconds": trained, "step": trainer.step_index, "iou": metrics["iou"],
                            # NaN (nothing rendered yet) is not JSON
                            "depth_mae_cm": None if math.isnan(metrics["depth_mae_cm"]) else metrics["depth_mae_cm"]})

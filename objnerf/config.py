@@ -169,15 +169,29 @@ class TrainSettings:
     n_views: Optional[int] = MISSING  # null: every training view; else the first n_views
     depth: bool = MISSING
     depth_weight: float = MISSING
+    surface_colour_weight: float = MISSING  # ours; 0 = the paper's loss
     optimize_extrinsics: bool = MISSING
     lr: float = MISSING
     extrinsics_lr_start: float = MISSING
     extrinsics_lr_end: float = MISSING
+    lr_end_fraction: float = MISSING
+    adam_betas: list[float] = MISSING
+    adam_eps: float = MISSING
+    extrinsics_adam_betas: list[float] = MISSING
+    extrinsics_adam_eps: float = MISSING
+    depth_max_transmittance: float = MISSING
     samples_per_diagonal: int = MISSING
+    early_stop_transmittance: float = MISSING
     occupancy_resolution: int = MISSING
+    occupancy_update_every: int = MISSING
+    occupancy_update_every_step_until: int = MISSING
+    occupancy_decay: float = MISSING
+    occupancy_threshold: float = MISSING
+    mlp_width: int = MISSING
     checkpoint_every: int = MISSING
     device: str = MISSING  # auto | cpu | cuda
     kernels: str = MISSING  # auto | fused | reference
+    threads: int = MISSING  # 0: every core
     field: HashGrid = field(default_factory=HashGrid)
 
 
@@ -186,6 +200,7 @@ class EvalSettings:
     split: str = MISSING  # test | train
     max_views: Optional[int] = MISSING
     previews: int = MISSING
+    opacity_threshold: float = MISSING
 
 
 # ----------------------------------------------------------------------------- stage apps
@@ -249,7 +264,7 @@ GROUP_OPTIONS: dict[str, dict[str, type]] = {
     "render": {"default": RenderSettings},
     "poses": {"ideal": IdealPoses, "noise": NoisePoses, "sfm": SfmPoses},
     "masks": {"ideal": IdealMasks, "noise": NoiseMasks, "segmenter": SegmenterMasks, "files": FileMasks},
-    "train": {"default": TrainSettings},
+    "train": {"default": TrainSettings, "paper": TrainSettings},
     "eval": {"default": EvalSettings},
 }
 

@@ -43,6 +43,14 @@ class Intrinsics:
         return np.array([[self.fl_x, 0.0, self.cx], [0.0, self.fl_y, self.cy], [0.0, 0.0, 1.0]])
 
 
+@dataclass(frozen=True)
+class AmodalTruth:
+    """One object's full silhouette and z-depth in one view, as if no other object were there."""
+
+    mask_path: Path  # uint8 PNG, 255 where the object covers the pixel
+    depth_path: Path  # float32 .npy, metres, 0 elsewhere
+
+
 @dataclass
 class Frame:
     """One view. ``transform_matrix`` and ``instance_path`` are what training sees (possibly
@@ -56,6 +64,7 @@ class Frame:
     gt_transform_matrix: np.ndarray
     split: str
     extra: dict[str, Any] = field(default_factory=dict)
+    gt_amodal: dict[int, AmodalTruth] = field(default_factory=dict)  # by object id; evaluation frames
 
     @property
     def name(self) -> str:
@@ -245,20 +254,30 @@ def _load_frame(check: _Checker, root: Path, raw: Any, index: int) -> Frame:
     split = check.string(raw, "split", where)
     if split not in SPLITS:
         raise check.fail(f"{where}split", f"must be one of {', '.join(SPLITS)}, got {split!r}")
+    amodal = {}
+    raw_amodal = check.get(raw, "gt_amodal", where, default={})
+    if not isinstance(raw_amodal, dict):
+        raise check.fail(f"{where}gt_amodal", "must be a JSON object {id: {mask, depth}}")
+    for key, record in raw_amodal.items():
+        inner = f"{where}gt_amodal.{key}."
+        if not str(key).isdigit() or not isinstance(record, dict):
+            raise check.fail(f"{where}gt_amodal.{key}", "must map an object id to {\"mask\": PNG, \"depth\": .npy}")
+        amodal[int(key)] = AmodalTruth(Path(os.path.normpath(root / check.string(record, "mask", inner))),
+                                       Path(os.path.normpath(root / check.string(record, "depth", inner))))
     known = {"file_path", "depth_file_path", "instance_path", "gt_instance_path", "transform_matrix",
-             "gt_transform_matrix", "split"}
+             "gt_transform_matrix", "split", "gt_amodal"}
     return Frame(image_path=Path(os.path.normpath(image)),
                  depth_path=None if depth is None else Path(os.path.normpath(depth)),
                  instance_path=Path(os.path.normpath(instances)),
                  gt_instance_path=Path(os.path.normpath(gt_instances)),
                  transform_matrix=pose, gt_transform_matrix=gt_pose, split=split,
-                 extra={k: v for k, v in raw.items() if k not in known})
+                 extra={k: v for k, v in raw.items() if k not in known}, gt_amodal=amodal)
 
 
 def validate_files(dataset: Dataset, file: Path) -> None:
     """Check that every file a frame names exists and agrees with the header: image, depth and
     instance sizes match ``w`` x ``h``; depth is float32, finite and non-negative; instance maps
-    hold only declared object ids (or 0)."""
+    hold only declared object ids (or 0); amodal truths name declared objects and fit the size."""
     width, height = dataset.intrinsics.w, dataset.intrinsics.h
     declared = np.array(sorted({0, *(obj.id for obj in dataset.objects)}), dtype=np.uint16)
     seen_instance_files: set[Path] = set()
@@ -271,14 +290,14 @@ def validate_files(dataset: Dataset, file: Path) -> None:
         if bits != 8 or colour not in ("RGB", "RGBA"):
             raise DatasetError(frame.image_path, f"must be 8-bit RGB, got {bits}-bit {colour}")
         if frame.depth_path is not None:
-            _require_file(frame.depth_path, f"{where}.depth_file_path")
-            depth = io.read_depth(frame.depth_path)
-            if depth.shape != (height, width):
-                raise DatasetError(frame.depth_path, f"depth is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]} (shape {depth.shape}), but {file} says w={width}, h={height}")
-            if depth.dtype != np.float32:
-                raise DatasetError(frame.depth_path, f"depth must be float32 metres, got {depth.dtype}")
-            if not np.all(np.isfinite(depth)) or depth.min() < 0:
-                raise DatasetError(frame.depth_path, "depth must be finite and >= 0 (0 = unknown)")
+            _check_depth(frame.depth_path, f"{where}.depth_file_path", file, width, height)
+        for object_id, truth in frame.gt_amodal.items():
+            if object_id not in declared[1:]:
+                raise DatasetError(f"{where}.gt_amodal", f"object id {object_id} is not declared in {file} objects")
+            _require_file(truth.mask_path, f"{where}.gt_amodal.{object_id}.mask")
+            if io.read_mask(truth.mask_path).shape != (height, width):
+                raise DatasetError(truth.mask_path, f"amodal mask is not {width}x{height} as {file} says")
+            _check_depth(truth.depth_path, f"{where}.gt_amodal.{object_id}.depth", file, width, height)
         for key, path in (("instance_path", frame.instance_path), ("gt_instance_path", frame.gt_instance_path)):
             if path in seen_instance_files:
                 continue
@@ -290,6 +309,17 @@ def validate_files(dataset: Dataset, file: Path) -> None:
             undeclared = np.setdiff1d(np.unique(ids), declared)
             if undeclared.size:
                 raise DatasetError(path, f"instance ids {undeclared.tolist()} are not declared in {file} objects (declared: {declared[1:].tolist()})")
+
+
+def _check_depth(path: Path, where: str, file: Path, width: int, height: int) -> None:
+    _require_file(path, where)
+    depth = io.read_depth(path)
+    if depth.shape != (height, width):
+        raise DatasetError(path, f"depth is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]} (shape {depth.shape}), but {file} says w={width}, h={height}")
+    if depth.dtype != np.float32:
+        raise DatasetError(path, f"depth must be float32 metres, got {depth.dtype}")
+    if not np.all(np.isfinite(depth)) or depth.min() < 0:
+        raise DatasetError(path, "depth must be finite and >= 0 (0 = unknown)")
 
 
 def _require_file(path: Path, where: str) -> None:
@@ -321,6 +351,9 @@ def dataset_to_json(dataset: Dataset, root: Path | None = None) -> dict[str, Any
             "gt_transform_matrix": np.asarray(frame.gt_transform_matrix).tolist(),
             "split": frame.split,
         })
+        if frame.gt_amodal:
+            record["gt_amodal"] = {str(k): {"mask": rel(t.mask_path), "depth": rel(t.depth_path)}
+                                   for k, t in sorted(frame.gt_amodal.items())}
         record.update(frame.extra)
         frames.append(record)
     return {

@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 import struct
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +74,25 @@ def write_instances(path: Path, ids: np.ndarray) -> None:
         raise OSError(f"{path}: could not write PNG")
 
 
+def read_mask(path: Path) -> np.ndarray:
+    """A single-channel 8-bit PNG mask as ``bool`` H x W (255 = inside, 0 = outside)."""
+    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if mask is None:
+        raise ObjnerfError(path, "cannot be read as an image")
+    if mask.dtype != np.uint8 or mask.ndim != 2:
+        raise ObjnerfError(path, f"mask must be single-channel uint8, got {mask.dtype} with shape {mask.shape}")
+    return mask >= 128
+
+
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    """Write a ``bool`` H x W mask as an 8-bit PNG (255 = inside)."""
+    if mask.dtype != np.bool_ or mask.ndim != 2:
+        raise ValueError(f"write_mask wants bool HxW, got {mask.dtype} {mask.shape}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+        raise OSError(f"{path}: could not write PNG")
+
+
 def read_depth(path: Path) -> np.ndarray:
     """A ``.npy`` z-depth map: ``float32`` H x W metres, 0 where unknown."""
     try:
@@ -104,7 +122,7 @@ def read_json(path: Path) -> Any:
 def write_json(path: Path, data: Any) -> None:
     """Write JSON via a temporary file and a rename, so a reader never sees half of it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+    partial = path.with_name(f".{path.name}.partial")  # a fixed name: a rerun overwrites a killed write
     with open(partial, "w") as handle:
         json.dump(data, handle, indent=2, default=_json_default)
         handle.write("\n")
@@ -144,6 +162,36 @@ def check_output_dir(out_dir: Path, marker: str) -> None:
         raise ObjnerfError("out_dir", f"{out_dir} cannot be created: {probe} is not writable")
 
 
+def staging_siblings(out_dir: Path) -> list[Path]:
+    """What writers of ``out_dir`` leave beside it while they work: ``.NAME.partial`` (files and
+    folders being written), ``.NAME.old`` (the previous output during its swap), and the same with
+    a token in the middle (``.NAME.x.partial``, from older versions and half-written checkpoints).
+    None of it survives a finished write; what a killed writer left is stale.
+
+    >>> names = [".run.partial", ".run.old", ".run.checkpoint.pt.partial", ".run.checkpoint.pt", "run", ".runs.partial"]
+    >>> sorted(name for name in names if is_staging_sibling("run", name))
+    ['.run.checkpoint.pt.partial', '.run.old', '.run.partial']
+    """
+    parent = Path(out_dir).absolute().parent
+    if not parent.is_dir():
+        return []
+    return sorted(entry for entry in parent.iterdir() if is_staging_sibling(Path(out_dir).name, entry.name))
+
+
+def is_staging_sibling(name: str, entry: str) -> bool:
+    return entry.startswith(f".{name}.") and entry.endswith((".partial", ".old"))
+
+
+def remove_stale_staging(out_dir: Path) -> None:
+    """Remove what a killed writer of ``out_dir`` left beside it (:func:`staging_siblings`). Only
+    one writer works on one output at a time (the workflow runs one job per output)."""
+    for entry in staging_siblings(out_dir):
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+
+
 class StagedDir:
     """A hidden sibling of ``out_dir`` that replaces ``out_dir`` whole when the block succeeds.
 
@@ -151,17 +199,21 @@ class StagedDir:
 
         with StagedDir(out_dir, marker="metrics.json") as staging:
             write_json(staging.path / "metrics.json", metrics)
+
+    The sibling's name is fixed (``.NAME.partial``), and entering the block first removes what
+    an earlier, killed writer left (:func:`remove_stale_staging`), so a rerun cleans up after a
+    kill at any moment.
     """
 
     def __init__(self, out_dir: Path | str, marker: str):
         self.out_dir = Path(out_dir).absolute()
         self.marker = marker
         check_output_dir(self.out_dir, marker)
-        self._token = uuid.uuid4().hex[:8]
-        self.path = self.out_dir.with_name(f".{self.out_dir.name}.{self._token}.partial")
+        self.path = self.out_dir.with_name(f".{self.out_dir.name}.partial")
 
     def __enter__(self) -> "StagedDir":
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_staging(self.out_dir)
         self.path.mkdir()
         return self
 
@@ -176,7 +228,7 @@ class StagedDir:
         shutil.rmtree(self.path, ignore_errors=True)
 
     def publish(self) -> None:
-        retired = self.out_dir.with_name(f".{self.out_dir.name}.{self._token}.old")
+        retired = self.out_dir.with_name(f".{self.out_dir.name}.old")
         if self.out_dir.exists():
             os.rename(self.out_dir, retired)
         os.rename(self.path, self.out_dir)

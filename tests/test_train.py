@@ -66,9 +66,9 @@ def test_fused_marcher_matches_the_reference(warm: bool, jitter: bool):
     assert fused.available()
     generator = torch.Generator().manual_seed(4)
     aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]])
-    grid = OccupancyGrid(aabb, 16, 0.01, torch.device("cpu"))
-    grid.occupied = torch.rand(16**3, generator=generator) < 0.3
-    grid.warm = warm
+    grid = OccupancyGrid(aabb, 16, 0.01, decay=0.95, threshold_opacity=0.01)
+    grid.occupied.copy_(torch.rand(16**3, generator=generator) < 0.3)
+    grid.updated.fill_(warm)
     origins = torch.randn(500, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, 0.8])
     directions = torch.nn.functional.normalize(torch.tensor([0.05, 0.07, 0.2]) - origins, dim=-1)
     directions = torch.nn.functional.normalize(directions + 0.1 * torch.randn(500, 3, generator=generator), dim=-1)
@@ -218,20 +218,29 @@ def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
 
 
 def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
-    from objnerf.train.__main__ import Trainer, fingerprint, prepare, save_checkpoint
+    """Killed at step 60 (a checkpoint on disk), the rerun resumes and ends where an
+    uninterrupted run ends: the same renders to float tolerance."""
+    from objnerf.train.trainer import Trainer, fingerprint, prepare, save_checkpoint
 
+    common = [f"data={cup_close}", "object=cup", "train.steps=100", "eval.max_views=1", *SMALL_TRAIN]
+    straight = run_stage("objnerf.train", *common, f"out_dir={tmp_path / 'straight'}")
+    assert straight.returncode == 0, straight.stderr[-3000:]
     out = tmp_path / "run"
-    overrides = [f"data={cup_close}", "object=cup", f"out_dir={out}", "train.steps=12", "eval.max_views=1", *SMALL_TRAIN]
-    cfg = compose("train", overrides)
+    cfg = compose("train", [*common, f"out_dir={out}"])
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    for _ in range(7):
+    for _ in range(60):
         trainer.train_step()
-    save_checkpoint(tmp_path / ".run.checkpoint.pt", trainer, fingerprint(cfg))  # as if killed at step 7
-    result = run_stage("objnerf.train", *overrides)
+    save_checkpoint(tmp_path / ".run.checkpoint.pt", trainer, fingerprint(cfg, trainer.compute))  # as if killed at step 60
+    result = run_stage("objnerf.train", *common, f"out_dir={out}")
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "resuming from step 7" in result.stderr
-    assert json.loads((out / "metrics.json").read_text())["steps"] == 12
+    assert "resuming from step 60" in result.stderr
+    resumed, uninterrupted = (json.loads((d / "metrics.json").read_text()) for d in (out, tmp_path / "straight"))
+    assert resumed["steps"] == uninterrupted["steps"] == 100
     assert not (tmp_path / ".run.checkpoint.pt").exists()
+    for name in ("0008_opacity.npy", "0008_depth.npy"):  # the first test view
+        a, b = np.load(out / "renders" / name), np.load(tmp_path / "straight" / "renders" / name)
+        assert np.abs(a - b).max() < 1e-3, name
+    assert resumed["iou"] > 0.5 and abs(resumed["iou"] - uninterrupted["iou"]) < 1e-3
 
 
 @pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
@@ -381,7 +390,8 @@ def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, 
     """The same seeded run on the fused kernels and on plain PyTorch: the encodings agree to
     float rounding and the marchers exactly, so the metrics agree closely (not bit for bit:
     rounding differences grow over the steps)."""
-    from objnerf.train.__main__ import Trainer, evaluate, prepare
+    from objnerf.train.evaluate import evaluate_run
+    from objnerf.train.trainer import Trainer, prepare
 
     metrics = {}
     for kernels in ("fused", "reference"):
@@ -391,7 +401,7 @@ def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, 
         assert trainer.field.fused == (kernels == "fused")
         for _ in range(cfg.train.steps):
             trainer.train_step()
-        metrics[kernels] = evaluate(cfg, trainer, tmp_path / kernels)
+        metrics[kernels] = evaluate_run(cfg, trainer, tmp_path / kernels)
     fused_run, reference_run = metrics["fused"], metrics["reference"]
     assert fused_run["iou"] > 0.8, fused_run
     assert abs(fused_run["iou"] - reference_run["iou"]) < 0.005, metrics

@@ -4,15 +4,33 @@ rays_per_step: 4096
 n_views: null            # null: every training view; N: the first N
 depth: true
 depth_weight: 3.0        # the paper's w_depth
+depth_max_transmittance: 1.0e-4   # the paper: the depth term sees rays with T_N below this
+surface_colour_weight: 0.3    # ours (objnerf/train/losses.py): keeps dark objects from a black fog; 0 = the paper's loss (train=paper)
 optimize_extrinsics: false
 lr: 0.01                 # Instant-NGP
+lr_end_fraction: 0.1     # ours: the field's learning rate decays exponentially to this fraction of lr
+adam_betas: [0.9, 0.99]  # Instant-NGP
+adam_eps: 1.0e-15        # Instant-NGP
 extrinsics_lr_start: 3.3e-4   # the paper, decayed exponentially ...
 extrinsics_lr_end: 1.0e-5     # ... to this
+extrinsics_adam_betas: [0.9, 0.99]   # the paper
+extrinsics_adam_eps: 1.0e-9          # the paper
 samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / this
+early_stop_transmittance: 1.0e-4   # samples behind this transmittance are dropped (0: keep all)
 occupancy_resolution: 32      # cells per side of the occupancy grid over the loose box
+occupancy_update_every: 16    # Instant-NGP
+# ours: also after each of the first steps. Before its first update a step marches every cell
+# (~10x the samples), and while the field changes fast, frequent updates let cells pruned too
+# early come back: the bluebell's stems (300 steps x 1024 rays) reached IoU 0.52 this way against
+# 0.33 with updates at steps 2, 4, 8 and every 16, and 0.43 with a 200-step warm-up.
+occupancy_update_every_step_until: 64
+occupancy_decay: 0.95         # Instant-NGP: each update decays a cell's density estimate by this
+occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacity over one step exceeds this
+mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs
 checkpoint_every: 250
 device: auto             # auto: cuda when available, else cpu
 kernels: auto            # auto = the fused CPU kernels (hash encoding, ray marcher) where they build, MLPs in bfloat16 where the CPU has AMX; fused = the same, the kernels required; reference = plain float32 PyTorch
+threads: 0               # CPU threads for torch and the fused kernels; 0 = every core (the workflow passes its job's threads)
 field:
   levels: 16             # the paper's Table I
   log2_table_size: 19

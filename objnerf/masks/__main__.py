@@ -24,8 +24,9 @@ from objnerf.cli import plain, stage_main
 from objnerf.dataset import TRANSFORMS, Dataset, DatasetWriter, Frame, derive, load_dataset
 from objnerf.errors import ConfigError, ObjnerfError
 from objnerf.io import check_output_dir
-from objnerf.masks.noise import corrupt_instances, iou
+from objnerf.masks.noise import corrupt_instances
 from objnerf.masks.segmenter import segment_frame
+from objnerf.metrics import mask_iou as iou
 
 KINDS = ("ideal", "noise", "segmenter", "files")
 

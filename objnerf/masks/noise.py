@@ -16,13 +16,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+
 MIN_RADIUS_FRACTION, MAX_RADIUS_FRACTION = 0.05, 0.25
 MAX_PATCHES = 20000
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
 def boundary_points(mask: np.ndarray) -> np.ndarray:

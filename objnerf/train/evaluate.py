@@ -1,10 +1,13 @@
 """Evaluation of a trained object field (CONTRACT.md, "Training run folder").
 
-- ``iou``: the rendered mask (opacity > 0.5) against the true instance mask, pooled over the
-  evaluation views (sum of intersections over sum of unions);
+- ``iou``: the rendered mask (opacity > ``eval.opacity_threshold``, 0.5) against the true
+  mask, pooled over the evaluation views (sum of intersections over sum of unions);
 - ``depth_mae_cm``: mean |rendered z-depth - true z-depth| over the pixels both masks call
   object, pooled over the views;
 - ``psnr``: of the rendered colour inside the true mask.
+
+The equations are :mod:`objnerf.metrics`. The true mask and depth of a view are the object's
+amodal truth where the frame has one (``gt_amodal``), else the instance map and depth map.
 
 Rendered z-depth is the expected termination distance given the ray terminates,
 ``(sum w_i t_i / sum w_i) cos(theta)``, where ``theta`` is the angle between the ray and the
@@ -15,17 +18,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from objnerf import io
-from objnerf.dataset import Intrinsics
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from objnerf import io, metrics
+from objnerf.dataset import Dataset, Frame, Intrinsics, SceneObject
+from objnerf.poses.metrics import pose_error_summary
 from objnerf.train.field import ObjectField
-from objnerf.train.rays import camera_directions, intersect_aabb, world_rays
+from objnerf.train.rays import camera_directions, intersect_aabb, se3_exp, world_rays
 from objnerf.train.render import OccupancyGrid, render_rays
 
-OPACITY_THRESHOLD = 0.5
+if TYPE_CHECKING:
+    from objnerf.train.trainer import Trainer
 
 
 @dataclass
@@ -37,7 +46,7 @@ class RenderedView:
 
 @torch.no_grad()
 def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intrinsics: Intrinsics,
-                step: float, max_samples: int, chunk: int = 8192) -> RenderedView:
+                step: float, max_samples: int, early_stop_transmittance: float, chunk: int = 8192) -> RenderedView:
     device = field.aabb.device
     h, w = intrinsics.h, intrinsics.w
     v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32),
@@ -53,7 +62,7 @@ def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intr
     for start in range(0, len(hits), chunk):
         rays = hits[start:start + chunk]
         out = render_rays(field, origins[rays], directions[rays], t_near[rays], t_far[rays], grid, step,
-                          max_samples, background=black.expand(len(rays), 3))
+                          max_samples, background=black.expand(len(rays), 3), early_stop_transmittance=early_stop_transmittance)
         colour[rays] = out.colour
         opacity[rays] = out.opacity
         depth[rays] = torch.where(out.opacity > 1e-6, out.depth / out.opacity.clamp(min=1e-6), torch.zeros_like(out.depth))
@@ -73,12 +82,13 @@ class ViewScores:
     colour_values: int
 
 
-def score_view(view: RenderedView, true_mask: np.ndarray, true_depth: np.ndarray | None, true_rgb: np.ndarray) -> ViewScores:
-    rendered = view.opacity > OPACITY_THRESHOLD
+def score_view(view: RenderedView, true_mask: np.ndarray, true_depth: np.ndarray | None, true_rgb: np.ndarray,
+               opacity_threshold: float) -> ViewScores:
+    """The parts of every metric in one view (summed over views by :func:`pooled_metrics`)."""
+    rendered = view.opacity > opacity_threshold
     both = rendered & true_mask
     depth_pixels = both & (true_depth > 0) if true_depth is not None else np.zeros_like(both)
-    abs_error = float(np.abs(view.depth_z[depth_pixels].astype(np.float64) - true_depth[depth_pixels]).sum()) \
-        if true_depth is not None else 0.0
+    abs_error = metrics.depth_abs_error(view.depth_z, true_depth, depth_pixels) if true_depth is not None else 0.0
     colour_error = (view.colour[true_mask].astype(np.float64) - true_rgb[true_mask] / 255.0) ** 2
     return ViewScores(intersection=int(both.sum()), union=int((rendered | true_mask).sum()),
                       abs_depth_error_sum=abs_error, depth_pixels=int(depth_pixels.sum()),
@@ -86,19 +96,17 @@ def score_view(view: RenderedView, true_mask: np.ndarray, true_depth: np.ndarray
 
 
 def pooled_metrics(scores: list[ViewScores]) -> dict[str, float]:
-    intersection = sum(s.intersection for s in scores)
-    union = sum(s.union for s in scores)
-    depth_pixels = sum(s.depth_pixels for s in scores)
-    colour_values = sum(s.colour_values for s in scores)
-    mse = sum(s.squared_colour_error_sum for s in scores) / max(colour_values, 1)
+    def total(name: str) -> float:
+        return sum(getattr(s, name) for s in scores)
+
     return {
-        "iou": intersection / union if union else float("nan"),
-        "depth_mae_cm": 100 * sum(s.abs_depth_error_sum for s in scores) / depth_pixels if depth_pixels else float("nan"),
-        "psnr": float(-10 * np.log10(mse)) if colour_values and mse > 0 else float("nan"),
+        "iou": metrics.iou(total("intersection"), total("union")),
+        "depth_mae_cm": 100 * metrics.depth_mae(total("abs_depth_error_sum"), int(total("depth_pixels"))),
+        "psnr": metrics.psnr(total("squared_colour_error_sum"), int(total("colour_values"))),
     }
 
 
-def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.ndarray) -> None:
+def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.ndarray, opacity_threshold: float) -> None:
     """Colour, depth (near bright), and the silhouette over the truth: white where both say
     object, red where only the NeRF does, blue where only the truth does (the paper's Fig. 1)."""
     io.write_rgb(folder / f"{name}_colour.png", np.round(view.colour * 255).astype(np.uint8))
@@ -109,9 +117,53 @@ def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.nd
         near, far = np.percentile(depth[shown], [1, 99])
         grey[shown] = np.round(255 * (1 - np.clip((depth[shown] - near) / max(far - near, 1e-6), 0, 1)) * 0.8 + 51).astype(np.uint8)
     io.write_rgb(folder / f"{name}_depth.png", np.repeat(grey[..., None], 3, axis=2))
-    rendered = view.opacity > OPACITY_THRESHOLD
+    rendered = view.opacity > opacity_threshold
     overlay = np.zeros(depth.shape + (3,), np.uint8)
     overlay[rendered & true_mask] = (255, 255, 255)
     overlay[rendered & ~true_mask] = (230, 40, 40)
     overlay[~rendered & true_mask] = (40, 90, 230)
     io.write_rgb(folder / f"{name}_silhouette.png", overlay)
+
+
+def evaluation_truth(dataset: Dataset, frame: Frame, target: SceneObject) -> tuple[np.ndarray, np.ndarray | None]:
+    """The object's true mask and z-depth (metres) in ``frame``: its amodal truth where the frame
+    has one (the object alone, as its NeRF renders it: another object in front hides nothing),
+    else the instance map and the depth map of the scene."""
+    amodal = frame.gt_amodal.get(target.id)
+    if amodal is not None:
+        return io.read_mask(amodal.mask_path), io.read_depth(amodal.depth_path)
+    true_mask = io.read_instances(frame.gt_instance_path) == target.id
+    if frame.depth_path is None:
+        return true_mask, None
+    return true_mask, io.read_depth(frame.depth_path) * dataset.depth_unit_scale_factor
+
+
+def evaluate_run(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
+    """Render every evaluation view into ``staging/renders`` and score it (module docstring),
+    with the pose errors before and after training."""
+    setup = trainer.setup
+    # in float64, so that poses which were not optimised come back exactly as they went in
+    initial = np.stack([f.transform_matrix for f in setup.train_frames])
+    final_poses = initial @ se3_exp(trainer.poses.twist.detach().cpu().double()).numpy()
+    renders = staging / "renders"
+    renders.mkdir(parents=True, exist_ok=True)
+    scores = []
+    train_index = {frame.name: i for i, frame in enumerate(setup.train_frames)}
+    for n, frame in enumerate(tqdm(setup.eval_frames, desc="evaluate", unit="view", dynamic_ncols=True)):
+        # on the training split, the poses the model ends with (they may have drifted, paper Sec. V-C)
+        c2w = final_poses[train_index[frame.name]] if cfg.eval.split == "train" else frame.gt_transform_matrix
+        view = render_view(trainer.field, trainer.grid, torch.from_numpy(c2w).float().to(trainer.device),
+                           setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance)
+        true_mask, true_depth = evaluation_truth(setup.dataset, frame, setup.target)
+        scores.append(score_view(view, true_mask, true_depth, io.read_rgb(frame.image_path), cfg.eval.opacity_threshold))
+        np.save(renders / f"{frame.name}_depth.npy", view.depth_z)
+        np.save(renders / f"{frame.name}_opacity.npy", view.opacity)
+        if n < cfg.eval.previews:
+            write_previews(renders, frame.name, view, true_mask, cfg.eval.opacity_threshold)
+    result = pooled_metrics(scores)
+    truth = np.stack([f.gt_transform_matrix for f in setup.train_frames])
+    for when, poses in (("init", initial), ("final", final_poses)):
+        errors = pose_error_summary(poses, truth)
+        result[f"pose_rot_err_deg_{when}"] = errors["rot_err_deg_mean"]
+        result[f"pose_trans_err_cm_{when}"] = errors["trans_err_cm_mean"]
+    return result

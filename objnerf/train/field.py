@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from objnerf.errors import ConfigError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.fused import Precomputed
 from objnerf.train.mlp import BiasFreeMLP, MLPActivations, fast_bfloat16_here
@@ -71,7 +72,8 @@ def fused_kernels_here(kernels: str) -> bool:
     if fused.available():
         return True
     if kernels == "fused":
-        raise RuntimeError("the fused kernels could not be built here")
+        raise ConfigError("train.kernels", f"fused was asked for, but the fused kernels could not be built here ({fused.build_error}); "
+                          "kernels=auto falls back to plain PyTorch")
     return False
 
 
@@ -96,6 +98,11 @@ class ObjectField(nn.Module):
         mlp_dtype = torch.bfloat16 if self.fused and fast_bfloat16_here() else torch.float32
         self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype)
         self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype)
+
+    @property
+    def mlp_dtype(self) -> torch.dtype:
+        """The dtype the MLPs compute in where the field now lives (bfloat16 runs on the CPU only)."""
+        return self.density_net.compute_dtype if self.aabb.device.type == "cpu" else torch.float32
 
     def normalise(self, positions: torch.Tensor) -> torch.Tensor:
         """World metres -> the unit cube of the loose box (clamped onto it)."""

@@ -1,7 +1,10 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``) and the ray marcher
 (``csrc/marching.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in
-``build/torch_extensions`` (``make`` builds them at install time; a missing build is compiled on
-first use, about a minute).
+``build/torch_extensions/KEY`` (``make`` builds them at install time; a missing build is compiled
+on first use, about a minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
+set (the build uses ``-march=native``), the compiler, the flags, torch and the sources. So on a
+cluster of mixed nodes each kind of CPU gets its own build, and no node loads one made for
+instructions it lacks.
 
 :class:`HashGridFused` has the same parameters and outputs as
 :class:`~objnerf.train.encoding.HashGridReference` and is used automatically for float32 CPU
@@ -12,7 +15,10 @@ cannot be built, the plain PyTorch references run instead.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
+import platform
+import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -22,22 +28,58 @@ import torch
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
 SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "module.cpp")]
-BUILD_DIR = Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+BUILDS = Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+# -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
+CFLAGS = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
+LDFLAGS = ["-fopenmp"]
+build_error: str | None = None  # why the last build failed, for the one-line error of kernels=fused
+
+
+def cpu_features() -> str:
+    """The CPU's model and instruction-set flags (Linux ``/proc/cpuinfo``; elsewhere the platform's
+    own description)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+    wanted = [line.split(":", 1)[1].strip() for line in lines if line.startswith(("flags", "model name", "Features"))]
+    return " | ".join(dict.fromkeys(wanted))  # each distinct line once (one per core otherwise)
+
+
+def compiler_version() -> str:
+    compiler = os.environ.get("CXX", "c++")
+    try:
+        return subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout.splitlines()[0]
+    except (OSError, IndexError, subprocess.SubprocessError):
+        return f"{compiler}: not found"
+
+
+@functools.cache
+def build_key() -> str:
+    """A short hash of everything the compiled kernels depend on (module docstring)."""
+    parts = [cpu_features(), compiler_version(), " ".join(CFLAGS + LDFLAGS), torch.__version__,
+             *(source.read_text() for source in SOURCES)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:12]
+
+
+def build_dir() -> Path:
+    return BUILDS / build_key()
 
 
 @functools.cache
 def extension():
     """The compiled module, or None (with one warning) when it cannot be built here."""
+    global build_error
     from torch.utils.cpp_extension import load
 
-    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    folder = build_dir()
+    folder.mkdir(parents=True, exist_ok=True)
     try:
-        # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
-        return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(BUILD_DIR),
-                    extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"], extra_ldflags=["-fopenmp"],
-                    verbose=False)
+        return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(folder),
+                    extra_cflags=CFLAGS, extra_ldflags=LDFLAGS, verbose=False)
     except Exception as err:  # a missing compiler must not stop training: the reference still works
-        warnings.warn(f"fused kernels unavailable, using the plain PyTorch references ({type(err).__name__}: {err})")
+        build_error = f"{type(err).__name__}: {str(err).strip().splitlines()[-1] if str(err).strip() else err}"
+        warnings.warn(f"fused kernels unavailable, using the plain PyTorch references ({build_error})")
         return None
 
 
@@ -93,7 +135,7 @@ def build() -> None:
     """``python -m objnerf.train.fused``: compile the extension now (the Makefile does this)."""
     if not available():
         sys.exit("fused kernels: build failed (the plain PyTorch references will be used)")
-    print(f"fused kernels built in {BUILD_DIR}")
+    print(f"fused kernels built in {build_dir()}")
 
 
 if __name__ == "__main__":

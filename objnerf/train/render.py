@@ -9,7 +9,7 @@ are made, so the field never sees empty space. Sums along a ray are segment sums
 Marching: ray ``r`` takes steps ``t_k = t_near + (k + offset_r) step`` (``offset`` is a random
 jitter in [0, 1) while training, 0.5 otherwise), keeps those with ``t_k < t_far`` in occupied
 cells, and, after a no-grad density pass (early termination), drops those after the ray's
-transmittance fell under ``EARLY_STOP_TRANSMITTANCE``. The fused C++ marcher
+transmittance fell under ``early_stop_transmittance`` (``train.early_stop_transmittance``). The fused C++ marcher
 (``csrc/marching.cpp``) does this on the CPU; :func:`march_rays_reference` is the plain PyTorch
 definition it is tested against, and the path on CUDA.
 """
@@ -20,12 +20,10 @@ import math
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
 from objnerf.train import fused
 from objnerf.train.field import DensityPass, ObjectField
-
-EARLY_STOP_TRANSMITTANCE = 1e-4
-
 
 @dataclass
 class RaySamples:
@@ -95,22 +93,31 @@ def compositing_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices:
     return weights, torch.exp(-sum_by_ray(optical, ray_indices, n_rays))
 
 
-class OccupancyGrid:
+class OccupancyGrid(nn.Module):
     """A coarse grid over the object's box marking where density might be (Instant-NGP).
 
-    Every ``update`` decays each cell's density estimate by 0.95 and raises it to the field's
-    density at a random point of the cell; a cell is occupied while its estimate, as opacity over
-    one step, exceeds 0.01 (or the mean estimate, if that is lower, so a young field keeps
-    cells). Until its first update every cell counts as occupied.
+    Every ``update`` decays each cell's density estimate by ``decay`` (0.95) and raises it to
+    the field's density at a random point of the cell; a cell is occupied while its estimate,
+    as opacity over one marching step, exceeds ``threshold_opacity`` (0.01), or the mean
+    estimate if that is lower, so that a young field keeps its cells. Until its first update
+    every cell counts as occupied. Its state is buffers (as nerfacc keeps it), so
+    ``state_dict`` and ``.to(device)`` work as for any module.
     """
 
-    def __init__(self, aabb: torch.Tensor, resolution: int, step: float, device: torch.device):
-        self.aabb = aabb.to(device)
+    def __init__(self, aabb: torch.Tensor, resolution: int, step: float, decay: float, threshold_opacity: float):
+        super().__init__()
+        self.register_buffer("aabb", aabb.detach().float().clone())
+        self.register_buffer("density", torch.zeros(resolution**3))
+        self.register_buffer("occupied", torch.ones(resolution**3, dtype=torch.bool))
+        self.register_buffer("updated", torch.tensor(False))
         self.resolution = resolution
-        self.density = torch.zeros(resolution**3, device=device)
-        self.occupied = torch.ones(resolution**3, dtype=torch.bool, device=device)
-        self.threshold = -math.log(1 - 0.01) / step  # density whose opacity over one step is 1 %
-        self.warm = False
+        self.decay = decay
+        self.threshold = -math.log(1 - threshold_opacity) / step  # density whose opacity over one step is that
+
+    @property
+    def warm(self) -> bool:
+        """Whether the grid was updated at least once (before that, every cell is occupied)."""
+        return bool(self.updated)
 
     def cell_index(self, positions: torch.Tensor) -> torch.Tensor:
         unit = (positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
@@ -124,21 +131,17 @@ class OccupancyGrid:
 
     @torch.no_grad()
     def update(self, field: ObjectField, generator: torch.Generator, chunk: int = 65536) -> None:
+        """``density <- max(decay * density, sigma(random point of each cell))``, then the
+        occupied cells anew (class docstring)."""
         n = self.resolution
         index = torch.arange(n**3, device=self.density.device)
         cell = torch.stack([index % n, (index // n) % n, index // (n * n)], dim=-1).float()
         jitter = torch.rand(cell.shape, generator=generator, device="cpu").to(cell.device)
         positions = self.aabb[0] + (cell + jitter) / n * (self.aabb[1] - self.aabb[0])
         fresh = torch.cat([field.density(positions[i:i + chunk]) for i in range(0, len(positions), chunk)])
-        self.density = torch.maximum(self.density * 0.95, fresh)
-        self.occupied = self.density > min(self.threshold, float(self.density.mean()))
-        self.warm = True
-
-    def state_dict(self) -> dict:
-        return {"density": self.density, "occupied": self.occupied, "warm": self.warm}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.density, self.occupied, self.warm = state["density"], state["occupied"], state["warm"]
+        self.density.copy_(torch.maximum(self.density * self.decay, fresh))
+        self.occupied.copy_(self.density > min(self.threshold, float(self.density.mean())))
+        self.updated.fill_(True)
 
 
 def march_steps(t_near: torch.Tensor, t_far: torch.Tensor, step: float, max_samples: int) -> int:
@@ -177,9 +180,9 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
 
 
 @torch.no_grad()
-def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor,
-                    directions: torch.Tensor) -> tuple[RaySamples, DensityPass | None]:
-    """Drop samples after a ray's transmittance fell below ``EARLY_STOP_TRANSMITTANCE``, using a
+def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor,
+                    min_transmittance: float) -> tuple[RaySamples, DensityPass | None]:
+    """Drop samples after a ray's transmittance fell below ``min_transmittance``, using a
     no-grad density pass (their weights are negligible, so they need no gradient). Also returns
     that pass for the kept samples, for the training pass to reuse (None if nothing was
     evaluated)."""
@@ -188,13 +191,14 @@ def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tens
     sigmas, density_pass = field.density_pass(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
     transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
-    keep = transmittance_before > EARLY_STOP_TRANSMITTANCE
+    keep = transmittance_before > min_transmittance
     return samples.subset(keep), density_pass.subset(keep)
 
 
 @dataclass
 class RenderedRays:
     colour: torch.Tensor  # R x 3, composited over ``background``
+    surface_colour: torch.Tensor  # R x 3, sum (w_i / O) c_i with the weights held fixed (0 if O = 0)
     opacity: torch.Tensor  # R, sum of weights
     depth: torch.Tensor  # R, sum w_i t_i (distance along the unit ray; not normalised)
     final_transmittance: torch.Tensor  # R
@@ -203,13 +207,17 @@ class RenderedRays:
 
 def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor,
                 t_far: torch.Tensor, grid: OccupancyGrid, step: float, max_samples: int,
-                background: torch.Tensor, jitter: torch.Tensor | None = None, early_stop: bool = True) -> RenderedRays:
+                background: torch.Tensor, jitter: torch.Tensor | None = None,
+                early_stop_transmittance: float = 0.0) -> RenderedRays:
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
-    background compositing)."""
+    background compositing), and the surface colour ``sum_i (w_i / O) c_i`` with ``O = sum w_i``
+    (the colour where the ray ends; its gradient reaches the colours only).
+    ``early_stop_transmittance > 0``: drop the samples behind that transmittance first
+    (:func:`terminate_early`; 0 keeps every sample)."""
     samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter, use_fused=field.fused)
     density_pass = None
-    if early_stop:
-        samples, density_pass = terminate_early(field, samples, origins, directions)
+    if early_stop_transmittance > 0:
+        samples, density_pass = terminate_early(field, samples, origins, directions, early_stop_transmittance)
     n_rays, ray_indices = len(origins), samples.ray_indices
     if len(ray_indices):
         sigmas, colours = field(samples.positions(origins, directions), directions, reuse=density_pass,
@@ -218,6 +226,9 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
         sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
     weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
     colour = sum_by_ray(weights[:, None] * colours, ray_indices, n_rays) + final[:, None] * background
-    return RenderedRays(colour=colour, opacity=sum_by_ray(weights, ray_indices, n_rays),
+    opacity = sum_by_ray(weights, ray_indices, n_rays)
+    fixed = weights.detach() / opacity.detach().clamp(min=1e-6)[ray_indices]
+    surface_colour = sum_by_ray(fixed[:, None] * colours, ray_indices, n_rays)
+    return RenderedRays(colour=colour, surface_colour=surface_colour, opacity=opacity,
                         depth=sum_by_ray(weights * samples.t_mid, ray_indices, n_rays),
                         final_transmittance=final, n_samples=len(ray_indices))

@@ -48,14 +48,33 @@ struct Marcher {
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution) {
+  const int64_t n_rays = origins.size(0);
+  for (const auto& t : {origins, directions, t_near, t_far, offsets, occupied, aabb}) {
+    TORCH_CHECK(t.device().is_cpu(), "march: CPU tensors only");
+  }
+  TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3 && directions.sizes() == origins.sizes(),
+              "march: origins and directions must both be N x 3");
+  TORCH_CHECK(t_near.dim() == 1 && t_near.size(0) == n_rays && t_far.sizes() == t_near.sizes(),
+              "march: t_near and t_far must have one entry per ray");
+  TORCH_CHECK(offsets.numel() == 0 || (offsets.dim() == 1 && offsets.size(0) == n_rays),
+              "march: offsets must be empty or have one entry per ray");
+  for (const auto& t : {origins, directions, t_near, t_far, aabb}) {
+    TORCH_CHECK(t.scalar_type() == torch::kFloat32, "march: float32 inputs");
+  }
+  TORCH_CHECK(offsets.numel() == 0 || offsets.scalar_type() == torch::kFloat32, "march: float32 offsets");
   TORCH_CHECK(origins.is_contiguous() && directions.is_contiguous() && t_near.is_contiguous() && t_far.is_contiguous(),
               "march: contiguous inputs");
-  TORCH_CHECK(origins.scalar_type() == torch::kFloat32 && aabb.scalar_type() == torch::kFloat32, "march: float32");
-  const int64_t n_rays = origins.size(0);
-  auto box = aabb.contiguous();
+  TORCH_CHECK(resolution >= 1 && max_samples >= 0 && step > 0, "march: need resolution >= 1, max_samples >= 0, step > 0");
+  TORCH_CHECK(occupied.numel() == 0 || (occupied.scalar_type() == torch::kBool && occupied.numel() == resolution * resolution * resolution),
+              "march: the occupancy grid must be empty (all occupied) or hold resolution^3 bools");
+  TORCH_CHECK(aabb.numel() == 6, "march: aabb must be 2 x 3");
+  // named, so that the data they point to outlives the marcher (a temporary's would not)
+  const auto box = aabb.contiguous();
+  const auto offsets_c = offsets.contiguous();
+  const auto occupied_c = occupied.contiguous();
   Marcher m{origins.data_ptr<float>(), directions.data_ptr<float>(), t_near.data_ptr<float>(), t_far.data_ptr<float>(),
-            offsets.numel() ? offsets.contiguous().data_ptr<float>() : nullptr,
-            occupied.numel() ? occupied.data_ptr<bool>() : nullptr, static_cast<float>(step), max_samples, {}, {}, resolution};
+            offsets_c.numel() ? offsets_c.data_ptr<float>() : nullptr,
+            occupied_c.numel() ? occupied_c.data_ptr<bool>() : nullptr, static_cast<float>(step), max_samples, {}, {}, resolution};
   const float* b = box.data_ptr<float>();
   for (int a = 0; a < 3; ++a) {
     m.lower[a] = b[a];

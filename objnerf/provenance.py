@@ -1,0 +1,62 @@
+"""How a result was computed: the code's commit and the machine's side of the method.
+
+Two rows of ``metrics.csv`` may come from different hosts: ``train.kernels=auto`` picks the
+fused or the plain kernels, and bfloat16 or float32 MLPs, per host. Every run records which
+(``metrics.json``: ``compute`` and ``git_commit``), and a checkpoint is resumed only under the
+same.
+"""
+
+from __future__ import annotations
+
+import functools
+import platform
+import subprocess
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@functools.cache
+def git_commit() -> str:
+    """The checkout's commit, with ``-dirty`` if tracked files differ from it; ``unknown``
+    outside a git checkout."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, timeout=30,
+                              check=True).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("-dirty" if dirty else "")
+
+
+@functools.cache
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def set_threads(threads: int) -> int:
+    """Use ``threads`` CPU threads for torch, its OpenMP pool and the fused kernels (0: torch's
+    default, every core); returns the count in force."""
+    if threads < 0:
+        raise ValueError(f"threads must be 0 (every core) or more, got {threads}")
+    if threads > 0:
+        torch.set_num_threads(threads)  # also sets OpenMP's count, which the C++ kernels use
+    return torch.get_num_threads()
+
+
+def compute_record(device: torch.device, fused: bool, mlp_dtype: torch.dtype) -> dict[str, object]:
+    """CONTRACT.md's ``compute``: where and how a run's numbers were computed."""
+    return {"device": str(device), "kernels": "fused" if fused else "reference",
+            "mlp_dtype": str(mlp_dtype).removeprefix("torch."), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "cpu": cpu_model()}

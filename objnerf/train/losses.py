@@ -1,0 +1,100 @@
+"""The training loss, one equation a function (paper, Method; ours marked as such).
+
+Each function takes explicit per-ray tensors of one batch of ``R`` rays and returns the term's
+*sum* over the batch; the trainer divides by the batch size, so that the loss is the paper's
+sums as means over the rays drawn.
+
+- :func:`photometric_error`: ``||e_rgb(r)||_2`` per ray (the paper's eq. for ``L_rgb``);
+- :func:`depth_supervised`: which rays the depth term sees (``R_p``, depth known, ``T_N < 1e-4``);
+- :func:`depth_error`: ``|D_hat(r) - d_gt(r)|`` on those rays (``L_depth``);
+- :func:`surface_colour_error` (ours): the colour where the ray ends against the pixel colour,
+  on positive rays, without the background and without touching the density;
+- :func:`total_loss`: their weighted sum over a batch, as the trainer takes it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from objnerf.train.render import RenderedRays
+
+
+def photometric_error(colour: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``||C_hat(r) - c(r)||_2`` per ray (R x 3 -> R). ``c(r)`` is the pixel colour on positive
+    rays and the ray's random background colour on negative rays (masked rays are never drawn).
+
+    The root has a tiny floor so that its gradient is finite at a perfect fit.
+
+    >>> photometric_error(torch.tensor([[0.3, 0.4, 0.0]]), torch.zeros(1, 3)).tolist()
+    [0.5]
+    """
+    return torch.sqrt(((colour - target) ** 2).sum(-1) + 1e-10)
+
+
+def depth_supervised(positive: torch.Tensor, true_depth_z: torch.Tensor, final_transmittance: torch.Tensor,
+                     max_transmittance: float) -> torch.Tensor:
+    """The rays ``R_d`` of the depth term: positive, with a known depth (``d_gt > 0``), and
+    nearly opaque (``T_N < max_transmittance``; the paper's threshold is ``1e-4``). Not
+    differentiable: it only selects.
+
+    >>> depth_supervised(torch.tensor([True, True, True, False]), torch.tensor([0.5, 0.0, 0.5, 0.5]),
+    ...                  torch.tensor([1e-5, 1e-5, 0.2, 1e-5]), 1e-4).tolist()
+    [True, False, False, False]
+    """
+    return positive & (true_depth_z > 0) & (final_transmittance.detach() < max_transmittance)
+
+
+def depth_error(rendered_distance: torch.Tensor, true_distance: torch.Tensor, supervised: torch.Tensor) -> torch.Tensor:
+    """``|D_hat(r) - d_gt(r)|`` on the supervised rays, 0 elsewhere (R). Both distances are
+    along the unit ray (``D_hat = sum_i w_i t_i``, unnormalised as in the paper; ``d_gt`` is the
+    z-depth divided by the cosine to the camera axis).
+
+    >>> depth_error(torch.tensor([1.0, 2.0]), torch.tensor([1.5, 0.0]), torch.tensor([True, False])).tolist()
+    [0.5, 0.0]
+    """
+    return (rendered_distance - true_distance).abs() * supervised
+
+
+def surface_colour_error(surface_colour: torch.Tensor, target: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+    """Ours: ``||c_surf(r) - c(r)||_2`` on positive rays, 0 elsewhere (R), where
+    ``c_surf = sum_i (w_i / O) c_i`` with the normalised weights held fixed
+    (:func:`~objnerf.train.render.render_rays` computes it): the colour where the ray ends, as
+    if the ray ended for sure.
+
+    Why: the paper composites every ray over a random background, ``C_hat = sum w_i c_i +
+    T_N c_random``. Early in training the object is half transparent, and for a dark pixel
+    (``c < T_N E[c_random] = T_N / 2``) the colour that best explains it is below 0: the
+    colour MLP's sigmoid is driven into saturation, where its gradient vanishes. Once every
+    colour is black, a half-transparent fog (opacity ``1 - 1.5 c``) minimises the paper's loss,
+    and nothing in it moves the field out: the dark box of ``tests/test_objects.py`` trains to
+    IoU 0.68 this way. This term asks the surface colour for the pixel colour whatever the
+    opacity and the background are, so the sigmoid stays where the pixel colours are. It
+    leaves the density to the paper's terms (the weights are constants in it).
+
+    >>> error = surface_colour_error(torch.tensor([[0.2, 0.2, 0.5], [0.9, 0.9, 0.9]]), torch.full((2, 3), 0.2),
+    ...                              torch.tensor([True, False]))
+    >>> [round(e, 4) for e in error.tolist()]  # a negative ray adds nothing
+    [0.3, 0.0]
+    """
+    return photometric_error(surface_colour, target) * positive
+
+
+def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Tensor, background: torch.Tensor,
+               true_distance: torch.Tensor | None, weights, batch_size: int) -> torch.Tensor:
+    """``(sum_R ||e_rgb|| + w_depth sum_{R_d} |e_depth| + w_surf sum_{R_p} ||e_surf||) / batch_size``.
+
+    ``out``: the rendered batch; ``positive``: which rays are positive (the rest negative);
+    ``pixel_colour`` and ``background`` (R x 3): the targets of positive and negative rays;
+    ``true_distance``: the true distance along each unit ray (z-depth / cos theta, 0 where
+    unknown), or None without depth supervision; ``weights``: the ``train`` config
+    (``depth_weight``, ``depth_max_transmittance``, ``surface_colour_weight``).
+    ``batch_size``: the rays drawn, including any that missed the box.
+    """
+    target = torch.where(positive[:, None], pixel_colour, background)
+    loss = photometric_error(out.colour, target).sum()
+    if weights.surface_colour_weight > 0:
+        loss = loss + weights.surface_colour_weight * surface_colour_error(out.surface_colour, pixel_colour, positive).sum()
+    if true_distance is not None:
+        supervised = depth_supervised(positive, true_distance, out.final_transmittance, weights.depth_max_transmittance)
+        loss = loss + weights.depth_weight * depth_error(out.depth, true_distance, supervised).sum()
+    return loss / batch_size

@@ -1,0 +1,177 @@
+"""Training one object's field: what a run is set up from, and the optimisation step by step.
+
+:func:`prepare` reads the dataset and builds the pool of training rays; :class:`Trainer` holds
+the field, the pose corrections, the occupancy grid and the optimisers, and takes steps
+(``python -m objnerf.train``, the bench and the tests all drive it). The loss is
+``objnerf/train/losses.py``'s terms; every hyperparameter comes from the config
+(``conf/train/default.yaml``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from objnerf import provenance
+from objnerf.cli import plain
+from objnerf.dataset import Dataset, Frame, SceneObject, load_dataset
+from objnerf.errors import ConfigError
+from objnerf.train import losses
+from objnerf.train.allocator import reuse_freed_memory
+from objnerf.train.data import PixelPool, build_pool
+from objnerf.train.encoding import HashGridConfig
+from objnerf.train.field import ObjectField
+from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb, world_rays
+from objnerf.train.render import OccupancyGrid, render_rays
+
+
+@dataclass
+class Setup:
+    dataset: Dataset
+    target: SceneObject
+    train_frames: list[Frame]
+    eval_frames: list[Frame]
+    pool: PixelPool
+    step: float  # metres between samples
+    max_samples: int
+
+
+def prepare(cfg: DictConfig) -> Setup:
+    dataset = load_dataset(cfg.data)
+    target = dataset.object_named(cfg.object)
+    train_frames = dataset.split("train")
+    if cfg.train.n_views is not None:
+        if cfg.train.n_views > len(train_frames):
+            raise ConfigError("train.n_views", f"{cfg.train.n_views} asked, the dataset has {len(train_frames)} training views")
+        train_frames = train_frames[: cfg.train.n_views]
+    eval_frames = train_frames if cfg.eval.split == "train" else dataset.split("test")
+    if not eval_frames:
+        raise ConfigError("eval.split", f"the dataset has no {cfg.eval.split} views")
+    if cfg.eval.max_views is not None:
+        eval_frames = eval_frames[: cfg.eval.max_views]
+    pool = build_pool(dataset, train_frames, target)
+    diagonal = float(np.linalg.norm(target.aabb[1] - target.aabb[0]))
+    return Setup(dataset, target, train_frames, eval_frames, pool, diagonal / cfg.train.samples_per_diagonal,
+                 cfg.train.samples_per_diagonal + 1)
+
+
+def fingerprint(cfg: DictConfig, compute: dict) -> str:
+    """What a checkpoint must match to be resumed: the whole config except where it is written,
+    and how it is computed (``compute``: another host may pick other kernels or MLP precision)."""
+    relevant = {k: v for k, v in plain(cfg).items() if k != "out_dir"}
+    relevant["data"] = str(Path(cfg.data).absolute())
+    relevant["compute"] = compute
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class Trainer:
+    def __init__(self, cfg: DictConfig, setup: Setup, device: torch.device):
+        reuse_freed_memory()
+        self.cfg, self.setup, self.device = cfg, setup, device
+        torch.manual_seed(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        grid_cfg = HashGridConfig(**plain(cfg.train.field))
+        aabb = torch.from_numpy(setup.target.aabb).float()
+        self.field = ObjectField(aabb, grid_cfg, kernels=cfg.train.kernels, hidden=cfg.train.mlp_width).to(device)
+        self.compute = provenance.compute_record(device, self.field.fused, self.field.mlp_dtype)
+        initial = torch.from_numpy(np.stack([f.transform_matrix for f in setup.train_frames])).float()
+        self.poses = PoseCorrection(initial, learnable=cfg.train.optimize_extrinsics).to(device)
+        self.grid = OccupancyGrid(self.field.aabb, cfg.train.occupancy_resolution, setup.step,
+                                  decay=cfg.train.occupancy_decay, threshold_opacity=cfg.train.occupancy_threshold).to(device)
+        # fused Adam: one pass over the 16.7 M table entries instead of several (6x faster here)
+        self.field_optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
+                                                betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps)
+        self.pose_optimizer = torch.optim.Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start,
+                                               betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
+        self.pool = setup.pool.to(device)
+        intr = setup.dataset.intrinsics
+        self.intrinsics = intr
+        self.step_index = 0
+        self.samples_seen = 0
+        self.train_seconds = 0.0
+
+    # -- schedules --------------------------------------------------------------------
+    def set_learning_rates(self) -> None:
+        progress = self.step_index / max(1, self.cfg.train.steps)
+        for group in self.field_optimizer.param_groups:
+            group["lr"] = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
+        start, end = self.cfg.train.extrinsics_lr_start, self.cfg.train.extrinsics_lr_end
+        for group in self.pose_optimizer.param_groups:
+            group["lr"] = start * (end / start) ** progress  # the paper: exponential decay
+
+    # -- one step ---------------------------------------------------------------------
+    def train_step(self) -> tuple[float, int]:
+        """One optimisation step, then the occupancy grid's refresh when due; (loss, samples)."""
+        loss, samples = self.optimise()
+        self.finish_step()
+        return loss, samples
+
+    def finish_step(self) -> bool:
+        """Count the step and refresh the occupancy grid when due (after each of the first
+        ``occupancy_update_every_step_until`` steps, then every ``occupancy_update_every``); True
+        if it was refreshed."""
+        self.step_index += 1
+        cfg = self.cfg.train
+        if self.step_index < cfg.occupancy_update_every_step_until or self.step_index % cfg.occupancy_update_every == 0:
+            self.grid.update(self.field, self.generator)
+            return True
+        return False
+
+    def optimise(self) -> tuple[float, int]:
+        """Sample rays, render, backpropagate the loss, step the optimisers."""
+        cfg = self.cfg.train
+        pick = torch.randint(len(self.pool), (cfg.rays_per_step,), generator=self.generator).to(self.device)
+        camera = self.pool.camera[pick]
+        c2w = self.poses()[camera]
+        dirs = camera_directions(self.pool.u[pick], self.pool.v[pick], self.intrinsics.fl_x, self.intrinsics.fl_y,
+                                 self.intrinsics.cx, self.intrinsics.cy)
+        origins, directions, cos_theta = world_rays(c2w, dirs)
+        t_near, t_far = intersect_aabb(origins, directions, self.field.aabb)
+        hits = torch.isfinite(t_near)  # corrected poses can swing a ray off the box
+        background = torch.rand(cfg.rays_per_step, 3, generator=self.generator).to(self.device)
+        jitter = torch.rand(cfg.rays_per_step, generator=self.generator).to(self.device)
+        rays = hits.nonzero(as_tuple=True)[0]
+        out = render_rays(self.field, origins[rays], directions[rays], t_near[rays], t_far[rays], self.grid,
+                          self.setup.step, self.setup.max_samples, background[rays], jitter[rays],
+                          early_stop_transmittance=cfg.early_stop_transmittance)
+        loss = losses.total_loss(out, self.pool.positive[pick][rays], self.pool.rgb[pick][rays], background[rays],
+                                 self.pool.depth_z[pick][rays] / cos_theta[rays] if cfg.depth else None, cfg,
+                                 batch_size=cfg.rays_per_step)
+        self.set_learning_rates()
+        self.field_optimizer.zero_grad(set_to_none=True)
+        self.pose_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.field_optimizer.step()
+        if cfg.optimize_extrinsics:
+            self.pose_optimizer.step()
+        return loss.item(), out.n_samples
+
+    # -- checkpoints ------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"field": self.field.state_dict(), "poses": self.poses.state_dict(),
+                "field_optimizer": self.field_optimizer.state_dict(), "pose_optimizer": self.pose_optimizer.state_dict(),
+                "grid": self.grid.state_dict(), "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+                "step": self.step_index, "samples_seen": self.samples_seen, "train_seconds": self.train_seconds}
+
+    def load(self, state: dict) -> None:
+        self.field.load_state_dict(state["field"])
+        self.poses.load_state_dict(state["poses"])
+        self.field_optimizer.load_state_dict(state["field_optimizer"])
+        self.pose_optimizer.load_state_dict(state["pose_optimizer"])
+        self.grid.load_state_dict(state["grid"])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.step_index, self.samples_seen, self.train_seconds = state["step"], state["samples_seen"], state["train_seconds"]
+
+
+def save_checkpoint(path: Path, trainer: Trainer, key: str) -> None:
+    partial = path.with_name(path.name + ".partial")
+    torch.save({"fingerprint": key, **trainer.state()}, partial)
+    os.replace(partial, path)

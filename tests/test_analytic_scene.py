@@ -1,0 +1,93 @@
+"""The trainer on a scene it has never seen from Blender: a plane, a sphere and a dark box,
+ray-cast exactly in numpy (``tests/analytic_scene.py``).
+
+It guards the trainer independently of the render stage. The dark box is the case that once
+trained into a half-transparent black fog under the paper's loss (``objnerf/train/losses.py``,
+:func:`~objnerf.train.losses.surface_colour_error` says why).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from objnerf import io
+from objnerf.cli import compose
+from objnerf.dataset import load_dataset
+from objnerf.train.trainer import Trainer, prepare
+from objnerf.train.evaluate import render_view
+from tests.analytic_scene import CRATE, CRATE_ID, LOOK_AT, SceneSpec, cast, write_analytic_scene
+from tests.conftest import run_stage
+
+
+@pytest.fixture(scope="module")
+def analytic_scene(tmp_path_factory) -> Path:
+    return write_analytic_scene(tmp_path_factory.mktemp("analytic") / "scene")
+
+
+def test_the_scene_is_what_it_says(analytic_scene):
+    """Independent checks of the ray caster: a ray straight down onto the crate's top ends at
+    its height, and every view's depth and ids agree with the camera and the boxes."""
+    origin = np.array([[0.15, -0.01, 1.0]])
+    _, distance, ids = cast(origin, np.array([[0.0, 0.0, -1.0]]), ("sphere", "crate"))
+    assert ids[0] == CRATE_ID and distance[0] == pytest.approx(1.0 - CRATE[1, 2])
+
+    dataset = load_dataset(analytic_scene)
+    assert [obj.name for obj in dataset.objects] == ["sphere", "crate"]
+    for obj in dataset.objects:
+        assert np.all(obj.aabb[0] < obj.aabb_tight[0]) and np.all(obj.aabb[1] > obj.aabb_tight[1])
+    test = dataset.split("test")
+    assert len(dataset.split("train")) == 60 and len(test) == 8
+    for frame in test:
+        visible = io.read_instances(frame.gt_instance_path) == CRATE_ID
+        alone = io.read_mask(frame.gt_amodal[CRATE_ID].mask_path)
+        assert alone[visible].all()  # the crate alone covers at least what is visible of it
+        depth = io.read_depth(frame.gt_amodal[CRATE_ID].depth_path)
+        assert np.all((depth > 0) == alone)
+        camera_distance = np.linalg.norm(frame.gt_transform_matrix[:3, 3] - LOOK_AT)
+        assert camera_distance == pytest.approx(0.6)
+        # the crate lies 0.4 to 0.8 m from a camera 0.6 m from the scene's centre
+        assert 0.4 < depth[alone].min() and depth[alone].max() < 0.8
+
+
+def test_dataset_round_trips_amodal_truth(analytic_scene):
+    record = json.loads((analytic_scene / "transforms.json").read_text())["frames"][-1]
+    assert record["gt_amodal"][str(CRATE_ID)] == {"mask": f"amodal/0067_{CRATE_ID}.png", "depth": f"amodal/0067_{CRATE_ID}.npy"}
+
+
+def crate_colour_after(scene: Path, *overrides: str) -> float:
+    """Mean rendered colour inside the crate's silhouette after 60 steps of 256 rays."""
+    cfg = compose("train", [f"data={scene}", "object=crate", "out_dir=/nonexistent", "train.steps=60",
+                            "train.rays_per_step=256", *overrides])
+    setup = prepare(cfg)
+    trainer = Trainer(cfg, setup, torch.device("cpu"))
+    for _ in range(cfg.train.steps):
+        trainer.train_step()
+    frame = setup.eval_frames[0]
+    view = render_view(trainer.field, trainer.grid, torch.from_numpy(frame.gt_transform_matrix).float(),
+                       setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance)
+    return float(view.colour[io.read_mask(frame.gt_amodal[CRATE_ID].mask_path)].mean())
+
+
+def test_dark_crate_keeps_its_colour(analytic_scene):
+    """The cause, early: under the paper's loss the colour MLP's sigmoid saturates to black
+    within 60 steps (below 1/255 everywhere); with the surface-colour term it does not."""
+    assert crate_colour_after(analytic_scene, "train=paper") < 1 / 255
+    assert crate_colour_after(analytic_scene) > 0.05
+
+
+@pytest.mark.parametrize("name", ["sphere", "crate"])
+def test_every_object_trains(analytic_scene, tmp_path, name):
+    """Default settings but a shorter schedule (the full one takes minutes a run): IoU and
+    depth MAE on the test views, scored against each object's amodal truth."""
+    out = tmp_path / name
+    result = run_stage("objnerf.train", f"data={analytic_scene}", f"object={name}", f"out_dir={out}",
+                       "train.steps=400")
+    assert result.returncode == 0, result.stderr[-2000:]
+    metrics = io.read_json(out / "metrics.json")
+    assert metrics["iou"] >= 0.95, metrics
+    assert metrics["depth_mae_cm"] <= 1.0, metrics
