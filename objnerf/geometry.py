@@ -45,7 +45,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     viewing direction.
 
     >>> c2w = look_at(np.array([0.0, -1.0, 0.0]), np.zeros(3))
-    >>> np.allclose(c2w[:3, 2], [0.0, 1.0, 0.0])   # +Z (backwards) points away from the target
+    >>> np.allclose(c2w[:3, 2], [0.0, -1.0, 0.0])   # +Z (backwards) points away from the target
     True
     """
     eye = np.asarray(eye, dtype=np.float64)

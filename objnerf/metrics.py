@@ -37,8 +37,8 @@ def depth_mae(abs_error_sum: float, pixels: int) -> float:
     """Mean absolute depth error from its parts (pooled: sums over views); NaN without pixels
     (nothing was both rendered and true: no depth to judge).
 
-    >>> depth_mae(0.3, 3), depth_mae(0.0, 0)
-    (0.1, nan)
+    >>> depth_mae(0.5, 4), depth_mae(0.0, 0)
+    (0.125, nan)
     """
     return abs_error_sum / pixels if pixels else float("nan")
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from omegaconf import MISSING, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from objnerf.cli import flatten
 
@@ -70,13 +71,26 @@ def profiles() -> list[str]:
     return sorted(p.stem for p in (CONF / "profile").glob("*.yaml"))
 
 
+def profile_file(name: str) -> Path:
+    """``conf/profile/NAME.yaml``, or a user's own profile given as a path to a YAML file."""
+    if name.endswith((".yaml", ".yml")):
+        path = Path(name)
+        if not path.is_file():
+            raise ValueError(f"profile={name!r}: no such file")
+        return path
+    if name not in profiles():
+        raise ValueError(f"profile={name!r} is unknown; allowed: {', '.join(profiles())}, or a path to a profile YAML")
+    return CONF / "profile" / f"{name}.yaml"
+
+
 def load_profile(name: str) -> tuple[Profile, dict[str, Experiment]]:
     """The profile and its experiments (each experiment's YAML with the profile's overrides
     merged over it); unknown keys fail here, before any job runs."""
-    if name not in profiles():
-        raise ValueError(f"profile={name!r} is unknown; allowed: {', '.join(profiles())}")
-    profile: Profile = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Profile),
-                                                           OmegaConf.load(CONF / "profile" / f"{name}.yaml")))
+    try:
+        profile: Profile = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Profile),
+                                                               OmegaConf.load(profile_file(name))))
+    except OmegaConfBaseException as err:
+        raise ValueError(f"profile {name}: {' '.join(str(err).split())}") from None
     experiments = {}
     for path in sorted((CONF / "experiment").glob("*.yaml")):
         merged = OmegaConf.merge(OmegaConf.structured(Experiment), OmegaConf.load(path),
@@ -185,12 +199,15 @@ def render_args(scene: str, profile: Profile, experiments: dict[str, Experiment]
     return [*cameras, f"cameras.n_train={n_train}", f"cameras.n_test={profile.n_test}", *_overrides("render.", render)]
 
 
-def poses_args(poses: str) -> list[str]:
+def poses_args(poses: str, threads: int = 0) -> list[str]:
+    """``threads``: what the job may use (structure-from-motion is the only threaded kind; 0: all)."""
     match = re.fullmatch(r"noise-t(?P<t>[\d.e-]+)-r(?P<r>[\d.e-]+)-s(?P<seed>\d+)", poses)
     if match:
         return ["poses=noise", f"poses.sigma_t={match['t']}", f"poses.sigma_r_deg={match['r']}", f"seed={match['seed']}"]
-    if poses in ("ideal", "sfm"):
-        return [f"poses={poses}"]
+    if poses == "sfm":
+        return ["poses=sfm", f"poses.threads={threads}"]
+    if poses == "ideal":
+        return ["poses=ideal"]
     raise ValueError(f"unknown poses id {poses!r}")
 
 
@@ -206,10 +223,32 @@ def masks_args(masks: str) -> list[str]:
 RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)")
 
 
-def train_args(split: str, run_name: str, profile: Profile) -> list[str]:
+def train_args(split: str, run_name: str, profile: Profile, threads: int = 0) -> list[str]:
     match = RUN_NAME.fullmatch(run_name)
     if not match:
         raise ValueError(f"unknown run name {run_name!r}")
     return [f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
             f"train.optimize_extrinsics={bool(int(match['extr']))}", f"seed={match['seed']}", f"eval.split={split}",
-            *_overrides("train.", profile.train), *_overrides("eval.", profile.eval)]
+            f"train.threads={threads}", *_overrides("train.", profile.train), *_overrides("eval.", profile.eval)]
+
+
+def check_stage_configs(profile: Profile, experiments: dict[str, Experiment]) -> None:
+    """Compose every stage's config the profile will ask for, now: an unknown or mistyped key in
+    the profile (``train: {stpes: 5}``) fails before any job runs, naming the key, instead of
+    when the first training job starts after hours of rendering."""
+    from hydra.errors import HydraException
+
+    from objnerf.cli import compose
+
+    runs = all_runs(experiments)
+    stages = [("render", ["out_dir=x", *render_args(scene, profile, experiments)]) for scene in dict.fromkeys(r.scene for r in runs)]
+    stages += [("poses", ["in_dir=x", "out_dir=y", *poses_args(p)]) for p in dict.fromkeys(r.poses for r in runs)]
+    stages += [("masks", ["in_dir=x", "out_dir=y", *masks_args(m)]) for m in dict.fromkeys(r.masks for r in runs)]
+    stages += [("train", ["data=x", "out_dir=y", *train_args(run.split, Path(run.run_dir).name, profile)])
+               for run in {r.split: r for r in runs}.values()]
+    for stage, args in stages:
+        try:
+            compose(stage, args)
+        except (HydraException, OmegaConfBaseException) as err:
+            message = " ".join(str(err).split()).split(" To append")[0]
+            raise ValueError(f"profile {profile.name}: the {stage} stage rejects its config: {message}") from None

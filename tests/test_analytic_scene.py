@@ -20,7 +20,7 @@ from objnerf.cli import compose
 from objnerf.dataset import load_dataset
 from objnerf.train.trainer import Trainer, prepare
 from objnerf.train.evaluate import render_view
-from tests.analytic_scene import CRATE, CRATE_ID, LOOK_AT, SceneSpec, cast, write_analytic_scene
+from tests.analytic_scene import CRATE, CRATE_ID, LOOK_AT, cast, write_analytic_scene
 from tests.conftest import run_stage
 
 
@@ -86,7 +86,7 @@ def test_every_object_trains(analytic_scene, tmp_path, name):
     depth MAE on the test views, scored against each object's amodal truth."""
     out = tmp_path / name
     result = run_stage("objnerf.train", f"data={analytic_scene}", f"object={name}", f"out_dir={out}",
-                       "train.steps=400")
+                       "train.steps=300")
     assert result.returncode == 0, result.stderr[-2000:]
     metrics = io.read_json(out / "metrics.json")
     assert metrics["iou"] >= 0.95, metrics

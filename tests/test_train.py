@@ -5,6 +5,9 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +20,7 @@ from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.rays import MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, hat, intersect_aabb, se3_exp
 from objnerf.train.render import (OccupancyGrid, compositing_weights, exclusive_sum_by_ray, march_rays,
                                    march_rays_reference, march_steps)
-from tests.conftest import render_once, run_stage
+from tests.conftest import REPO, render_once, run_stage
 
 
 def test_weights_of_constant_density_slabs():
@@ -201,13 +204,22 @@ def cup_close(tmp_path_factory) -> Path:
 def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
     out = tmp_path / "run"
     result = run_stage("objnerf.train", f"data={cup_close}", "object=cup", f"out_dir={out}", "train.steps=150",
-                       "eval.split=train", *SMALL_TRAIN)
+                       "eval.split=train", "train.threads=1", *SMALL_TRAIN)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["iou"] > 0.9, metrics
     assert metrics["depth_mae_cm"] < 3.0, metrics  # sane; the cup's cavity needs far more steps than this
     assert metrics["steps"] == 150 and metrics["eval_split"] == "train" and metrics["n_eval_views"] == 8
     assert metrics["config"]["train.depth"] is True and metrics["object"] == "cup"
+    from objnerf.train.field import fused_kernels_here
+    from objnerf.train.mlp import fast_bfloat16_here
+
+    fused = fused_kernels_here("auto")
+    assert metrics["compute"] == {"device": "cpu", "kernels": "fused" if fused else "reference",
+                                  "mlp_dtype": "bfloat16" if fused and fast_bfloat16_here() else "float32",
+                                  "threads": 1, "torch": torch.__version__, "cpu": metrics["compute"]["cpu"]}
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert metrics["git_commit"].removesuffix("-dirty") == head
     for frame in range(8):
         depth = np.load(out / "renders" / f"{frame:04d}_depth.npy")
         opacity = np.load(out / "renders" / f"{frame:04d}_opacity.npy")
@@ -223,7 +235,8 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     from objnerf.train.trainer import Trainer, fingerprint, prepare, save_checkpoint
 
     common = [f"data={cup_close}", "object=cup", "train.steps=100", "eval.max_views=1", *SMALL_TRAIN]
-    straight = run_stage("objnerf.train", *common, f"out_dir={tmp_path / 'straight'}")
+    # checkpoints on the way change nothing, and go into an output folder's parent not made yet
+    straight = run_stage("objnerf.train", *common, "train.checkpoint_every=50", f"out_dir={tmp_path / 'new' / 'straight'}")
     assert straight.returncode == 0, straight.stderr[-3000:]
     out = tmp_path / "run"
     cfg = compose("train", [*common, f"out_dir={out}"])
@@ -234,11 +247,11 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     result = run_stage("objnerf.train", *common, f"out_dir={out}")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "resuming from step 60" in result.stderr
-    resumed, uninterrupted = (json.loads((d / "metrics.json").read_text()) for d in (out, tmp_path / "straight"))
+    resumed, uninterrupted = (json.loads((d / "metrics.json").read_text()) for d in (out, tmp_path / "new" / "straight"))
     assert resumed["steps"] == uninterrupted["steps"] == 100
     assert not (tmp_path / ".run.checkpoint.pt").exists()
     for name in ("0008_opacity.npy", "0008_depth.npy"):  # the first test view
-        a, b = np.load(out / "renders" / name), np.load(tmp_path / "straight" / "renders" / name)
+        a, b = np.load(out / "renders" / name), np.load(tmp_path / "new" / "straight" / "renders" / name)
         assert np.abs(a - b).max() < 1e-3, name
     assert resumed["iou"] > 0.5 and abs(resumed["iou"] - uninterrupted["iou"]) < 1e-3
 
@@ -408,13 +421,32 @@ def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, 
     assert abs(fused_run["depth_mae_cm"] - reference_run["depth_mae_cm"]) < 0.05, metrics
 
 
-def test_the_worked_examples_in_the_docstrings():
-    import doctest
+def test_required_fused_kernels_that_cannot_build_are_a_one_line_error(tiny_dataset: Path, tmp_path: Path):
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), OBJNERF_BUILD_DIR=str(tmp_path / "builds"))
+    result = subprocess.run([sys.executable, "-m", "objnerf.train", f"data={tiny_dataset}", "object=cup",
+                             f"out_dir={tmp_path / 'run'}", "train.kernels=fused"], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 2, result.stderr[-3000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and errors[0].startswith("error: train.kernels: fused was asked for"), result.stderr[-3000:]
+    assert "Traceback" not in result.stderr and not (tmp_path / "run").exists()
 
-    from objnerf.train import render
 
-    result = doctest.testmod(render)
-    assert result.attempted >= 3 and result.failed == 0, result
+def test_the_fused_marcher_checks_its_inputs():
+    from objnerf.train import fused
+
+    ext = fused.extension()
+    rays = torch.zeros(4, 3)
+    t = torch.zeros(4)
+    good = dict(offsets=torch.zeros(4), occupied=torch.ones(8, dtype=torch.bool))
+    args = lambda offsets, occupied: (rays, rays, t, t + 1, offsets, 0.1, 8, occupied, torch.zeros(2, 3), 2)  # noqa: E731
+    ext.march(*args(**good))
+    with pytest.raises(RuntimeError, match="offsets"):
+        ext.march(*args(torch.zeros(3), good["occupied"]))
+    with pytest.raises(RuntimeError, match="resolution"):
+        ext.march(*args(good["offsets"], torch.ones(9, dtype=torch.bool)))
+    with pytest.raises(RuntimeError, match="N x 3"):
+        ext.march(torch.zeros(4, 2), rays, t, t + 1, good["offsets"], 0.1, 8, good["occupied"], torch.zeros(2, 3), 2)
 
 
 @pytest.mark.slow

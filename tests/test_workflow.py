@@ -55,29 +55,77 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
     assert "Nothing to be done" in again.stdout + again.stderr
 
 
-def test_kill_and_rerun_finishes_without_redoing_work(tmp_path: Path):
+def _staging_folders(root: Path, pattern: str) -> list[Path]:
+    return [p for p in root.glob(pattern) if p.is_dir()] if root.exists() else []
+
+
+# Moments to kill the workflow at, each seen from the files it leaves: a render half written, a
+# training run half way (its checkpoint), a finished training run writing its renders.
+KILL_MOMENTS = {
+    "rendering": lambda results: bool(_staging_folders(results / "datasets", "*/.render.partial")),
+    "training": lambda results: (results / "runs").exists() and any((results / "runs").rglob(".*.checkpoint.pt")),
+    "writing renders": lambda results: bool(_staging_folders(results / "runs", "*/*/*/.*.partial")),
+}
+
+
+def test_kill_at_several_moments_and_rerun_finishes(tmp_path: Path):
+    """Kill the whole workflow (SIGKILL to its process group) at each moment of KILL_MOMENTS in
+    turn, rerunning in between; the last rerun finishes with every output whole, nothing
+    partial left anywhere, and no finished render made again."""
     results = tmp_path / "results"
-    args = [*SNAKEMAKE, "--cores", "1", "reproduce_all", "--config", "profile=tiny", f"results={results}"]
-    process = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 600
-    checkpoint = None
-    while time.time() < deadline and checkpoint is None:  # wait for a training run to be half way
-        found = list((results / "runs").rglob(".*.checkpoint.pt")) if (results / "runs").exists() else []
-        checkpoint = found[0] if found else None
-        time.sleep(0.2)
-    assert checkpoint is not None, "no training run started"
-    renders = sorted((results / "datasets").glob("*/render/transforms.json"))
-    stamps = {path: path.stat().st_mtime_ns for path in renders}
-    os.killpg(process.pid, signal.SIGKILL)
-    process.wait()
-    assert snakemake("--unlock", "--config", "profile=tiny", f"results={results}").returncode == 0
-    result = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}", "--rerun-incomplete")
-    assert result.returncode == 0, result.stderr[-4000:]
-    assert (results / "report" / "table2.md").exists()
+    args = [*SNAKEMAKE, "--cores", "1", "reproduce_all", "--config", "profile=tiny", f"results={results}",
+            "--rerun-incomplete"]
+    killed_at, stamps = [], {}
+    for attempt in range(len(KILL_MOMENTS) + 1):
+        process = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                   start_new_session=True)
+        deadline, moment = time.time() + 600, None
+        while moment is None and process.poll() is None and time.time() < deadline:
+            moment = next((name for name, seen in KILL_MOMENTS.items() if name not in killed_at and seen(results)), None)
+            time.sleep(0.01)
+        if moment is None:  # it finished (or hung): no moment left to kill at
+            _, stderr = process.communicate(timeout=600)
+            assert process.returncode == 0, stderr[-4000:]
+            break
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+        killed_at.append(moment)
+        for path in results.glob("datasets/*/render/transforms.json"):
+            stamps.setdefault(path, path.stat().st_mtime_ns)
+        assert snakemake("--unlock", "--config", "profile=tiny", f"results={results}").returncode == 0
+    assert sorted(killed_at) == sorted(KILL_MOMENTS), f"killed at {killed_at} only"
+    assert (results / "report" / "table2.md").exists() and (results / "metrics.csv").exists()
     for path, stamp in stamps.items():
         assert path.stat().st_mtime_ns == stamp, f"{path} was rendered again"
+    assert len(list(results.glob("runs/*/*/*/*/metrics.json"))) == len({r.run_dir for r in study.all_runs(study.load_profile("tiny")[1])})
     assert not list((results / "runs").rglob(".*.checkpoint.pt")), "finished runs leave no checkpoint"
-    assert not list(results.rglob("*.partial")), "no half-written folder or file is left"
+    leftovers = [p for p in results.rglob(".*") if p.name.endswith((".partial", ".old"))]
+    assert not leftovers, f"half-written files or folders left: {leftovers}"
+
+
+def test_a_stage_killed_in_structure_from_motion_reruns_cleanly(diorama_sequence: Path, tmp_path: Path):
+    """The poses stage killed while pycolmap works (as soon as its database appears, and a
+    second later), then run again: its output is whole and nothing of the killed attempts is
+    left beside it."""
+    out = tmp_path / "poses_sfm"
+    database = tmp_path / ".poses_sfm.sfm.partial" / "database.db"
+    command = [sys.executable, "-m", "objnerf.poses", f"in_dir={diorama_sequence}", f"out_dir={out}", "poses=sfm",
+               "poses.threads=1"]
+    for delay in (0.0, 1.0):
+        process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   start_new_session=True)
+        deadline = time.time() + 300
+        while not database.exists() and process.poll() is None and time.time() < deadline:
+            time.sleep(0.01)
+        time.sleep(delay)
+        assert process.poll() is None, "structure from motion ended before the kill"
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+        assert not out.exists() and database.exists()  # killed mid-way, its work folder left behind
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (out / "transforms.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["poses_sfm"]
 
 
 def test_lint_is_clean():
@@ -86,10 +134,44 @@ def test_lint_is_clean():
     assert "Congratulations, your workflow is in a good condition!" in result.stdout + result.stderr
 
 
+def job_table(output: str) -> dict[str, int]:
+    """Snakemake's "Job stats" table (``job count`` rows up to ``total``) as a dict."""
+    lines = output[output.index("Job stats:"):].splitlines()[3:]
+    table = {}
+    for line in lines:
+        name, count = line.split()
+        table[name] = int(count)
+        if name == "total":
+            return table
+    raise AssertionError("no total row in the job table")
+
+
 def test_slurm_profile_dry_run():
     result = snakemake("-n", "--profile", "workflow/profiles/slurm", "reproduce_all", "--config", "profile=paper")
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "train" in result.stdout and "578" in result.stdout  # the whole paper study
+    jobs = job_table(result.stdout)
+    _, experiments = study.load_profile("paper")
+    runs = study.all_runs(experiments)
+    assert jobs["train"] == len({run.run_dir for run in runs})  # the whole paper study, each run once
+    assert jobs["render"] == len({run.scene for run in runs})
+    assert jobs["total"] == sum(count for name, count in jobs.items() if name != "total")
+
+
+def test_config_typos_fail_before_any_job(tmp_path: Path):
+    """A mistyped workflow key, and a mistyped stage key in a profile, each stop the dry run with
+    the key named, before anything is written."""
+    typo = snakemake("-n", "reproduce_all", "--config", "profle=paper", f"results={tmp_path / 'a'}")
+    assert typo.returncode != 0 and "'profle' was unexpected" in typo.stdout + typo.stderr
+    profile = tmp_path / "mine.yaml"
+    tiny = (REPO / "conf" / "profile" / "tiny.yaml").read_text()
+    profile.write_text(tiny.replace("  steps: 30", "  stpes: 30"))
+    stage_typo = snakemake("-n", "reproduce_all", "--config", f"profile={profile}", f"results={tmp_path / 'b'}")
+    assert stage_typo.returncode != 0 and "train.stpes" in stage_typo.stdout + stage_typo.stderr
+    profile.write_text(tiny)  # the same profile without the typo is a valid study of one's own
+    fine = snakemake("-n", "reproduce_all", "--config", f"profile={profile}", f"results={tmp_path / 'c'}")
+    assert fine.returncode == 0, fine.stderr[-3000:]
+    assert job_table(fine.stdout)["train"] == len({r.run_dir for r in study.all_runs(study.load_profile("tiny")[1])})
+    assert not any((tmp_path / name).exists() for name in "abc")
 
 
 def test_hydra_sweeps_can_go_to_slurm():

@@ -1,4 +1,4 @@
-# The measurements quoted in the README (issue 5's acceptance, scaled to fit 2 CPU cores):
+# The measurements quoted in the README (the paper's Fig. 7 and 9 settings, scaled to fit 2 CPU cores):
 # ideal data, 100 training views at radius 0.6, depth on and off, for each object; and 2 cm /
 # 3 degree pose noise with and without extrinsics optimisation, for the cup.
 name: measure

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from objnerf import io
 from objnerf.cli import plain, stage_main
 from objnerf.dataset import TRANSFORMS, DatasetWriter, derive, load_dataset
 from objnerf.io import check_output_dir
@@ -49,7 +50,10 @@ def derive_poses(cfg: DictConfig) -> Path:
     elif kind == "sfm":
         from objnerf.poses.sfm import estimate_poses
 
-        result = estimate_poses(source, train, cfg.poses)
+        out_dir = Path(cfg.out_dir).absolute()
+        io.remove_stale_staging(out_dir)  # what a killed attempt left, its COLMAP folder too
+        # beside the output, so that a killed run's folder is found and removed by the rerun
+        result = estimate_poses(source, train, cfg.poses, workdir=out_dir.with_name(f".{out_dir.name}.sfm.partial"))
         new_pose = result.poses
         report.update({"n_registered": len(result.poses), "registered_fraction": len(result.poses) / len(train),
                        "unregistered_frames": sorted(f.name for f in train if f.name not in result.poses),

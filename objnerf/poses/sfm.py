@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass
@@ -38,12 +40,28 @@ class SfmResult:
     keypoints_per_image: float
 
 
+@contextlib.contextmanager
+def _work_folder(path: Path | None):
+    if path is None:
+        with tempfile.TemporaryDirectory(prefix="objnerf-sfm-") as folder:
+            yield Path(folder)
+        return
+    shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True)
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def colmap_threads(threads: int) -> int:
     return -1 if threads <= 0 else threads
 
 
-def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
-    """Run SfM on ``frames`` and return the poses of those that registered, aligned to the truth."""
+def estimate_poses(dataset: Dataset, frames: list[Frame], cfg, workdir: Path | None = None) -> SfmResult:
+    """Run SfM on ``frames`` and return the poses of those that registered, aligned to the truth.
+    ``workdir``: where COLMAP's database and models go (created, and removed afterwards); a fresh
+    temporary folder if None."""
     import pycolmap
     if cfg.features not in ("sift", "orb"):
         raise ObjnerfError("poses.features", f"unknown feature type {cfg.features!r}; allowed: sift, orb")
@@ -54,8 +72,7 @@ def estimate_poses(dataset: Dataset, frames: list[Frame], cfg) -> SfmResult:
     ordered = bool(dataset.extra.get("trajectory_ordered", False))
     matcher = cfg.matcher if cfg.matcher != "auto" else ("sequential" if ordered else "exhaustive")
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="objnerf-sfm-") as workdir:
-        work = Path(workdir)
+    with _work_folder(workdir) as work:
         image_dir = work / "images"
         image_dir.mkdir()
         names = []

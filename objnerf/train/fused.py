@@ -28,7 +28,8 @@ import torch
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
 SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "module.cpp")]
-BUILDS = Path(__file__).resolve().parents[2] / "build" / "torch_extensions"
+# OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
+BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
 CFLAGS = ["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"]
 LDFLAGS = ["-fopenmp"]

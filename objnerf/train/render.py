@@ -9,7 +9,7 @@ are made, so the field never sees empty space. Sums along a ray are segment sums
 Marching: ray ``r`` takes steps ``t_k = t_near + (k + offset_r) step`` (``offset`` is a random
 jitter in [0, 1) while training, 0.5 otherwise), keeps those with ``t_k < t_far`` in occupied
 cells, and, after a no-grad density pass (early termination), drops those after the ray's
-transmittance fell under ``early_stop_transmittance`` (``train.early_stop_transmittance``). The fused C++ marcher
+transmittance fell under ``train.early_stop_transmittance``. The fused C++ marcher
 (``csrc/marching.cpp``) does this on the CPU; :func:`march_rays_reference` is the plain PyTorch
 definition it is tested against, and the path on CUDA.
 """
@@ -24,6 +24,7 @@ from torch import nn
 
 from objnerf.train import fused
 from objnerf.train.field import DensityPass, ObjectField
+
 
 @dataclass
 class RaySamples:

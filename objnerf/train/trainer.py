@@ -172,6 +172,7 @@ class Trainer:
 
 
 def save_checkpoint(path: Path, trainer: Trainer, key: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)  # the run folder's parent may not exist yet
     partial = path.with_name(path.name + ".partial")
     torch.save({"fingerprint": key, **trainer.state()}, partial)
     os.replace(partial, path)

@@ -3,13 +3,16 @@
 import sys
 from pathlib import Path
 
+from snakemake.utils import validate
+
 from objnerf import workflow as study
 
 PYTHON = sys.executable
-config.setdefault("profile", "smoke")
+validate(config, "../schemas/config.schema.yaml")  # unknown keys fail here, with defaults filled in
 PROFILE, EXPERIMENTS = study.load_profile(config["profile"])
-RESULTS = Path(config.get("results", "results"))
+RESULTS = Path(config["results"])
 RUNS = study.all_runs(EXPERIMENTS)
+study.check_stage_configs(PROFILE, EXPERIMENTS)  # each stage's config composed now: a typo fails before any job
 
 
 def run_dirs(experiment=None):

@@ -10,7 +10,7 @@ rule poses:
         RESULTS / "logs" / "poses" / "{scene}" / "{poses}.log",
     params:
         python=PYTHON,
-        args=lambda wc: quoted(study.poses_args(wc.poses)),
+        args=lambda wc, threads: quoted(study.poses_args(wc.poses, threads)),
     threads: 8  # structure-from-motion uses them; capped to --cores locally
     resources:
         mem_mb=4000,

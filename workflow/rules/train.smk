@@ -9,8 +9,8 @@ rule train:
         RESULTS / "logs" / "train" / "{scene}" / "{poses}__{masks}" / "{split}" / "{run}.log",
     params:
         python=PYTHON,
-        args=lambda wc: quoted(study.train_args(wc.split, wc.run, PROFILE)),
-    threads: 1
+        args=lambda wc, threads: quoted(study.train_args(wc.split, wc.run, PROFILE, threads)),
+    threads: 1  # torch and the fused kernels use exactly this many
     resources:
         mem_mb=6000,
         runtime=240,

@@ -12,9 +12,10 @@ default-resources:
   mem_mb: 4000
   runtime: 60
   cpus_per_task: 2
-set-threads:
+set-threads:  # each job's tools get exactly these (torch, OpenMP, Cycles, COLMAP)
   render: 8
   poses: 8
+  train: 4
 set-resources:
   render:
     cpus_per_task: 8

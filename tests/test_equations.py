@@ -1,0 +1,156 @@
+"""The paper's equations as functions (``objnerf/train/losses.py``, ``objnerf/metrics.py``), the
+occupancy grid's update rule, and the point-to-triangle distance, each against values worked out
+by hand or by a slow independent computation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from objnerf import metrics
+from objnerf.mesh import point_triangle_distance
+from objnerf.train import losses
+from objnerf.train.evaluate import RenderedView, pooled_metrics, score_view
+from objnerf.train.render import OccupancyGrid, RenderedRays
+
+
+def rendered(colour, surface_colour, opacity, depth, final_transmittance) -> RenderedRays:
+    as_tensor = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    return RenderedRays(colour=as_tensor(colour), surface_colour=as_tensor(surface_colour), opacity=as_tensor(opacity),
+                        depth=as_tensor(depth), final_transmittance=as_tensor(final_transmittance), n_samples=0)
+
+
+WEIGHTS = OmegaConf.create({"depth_weight": 3.0, "depth_max_transmittance": 1e-4, "surface_colour_weight": 0.5})
+
+
+def test_total_loss_by_hand():
+    # ray 0: positive, nearly opaque, depth known; ray 1: negative; ray 2: positive but half transparent
+    out = rendered(colour=[[0.3, 0.4, 0.0], [0.1, 0.1, 0.1], [0.5, 0.5, 0.5]],
+                   surface_colour=[[0.2, 0.4, 0.0], [0.9, 0.9, 0.9], [0.5, 0.5, 0.5]],
+                   opacity=[1.0, 0.2, 0.5], depth=[1.2, 0.3, 0.4], final_transmittance=[1e-5, 0.8, 0.5])
+    positive = torch.tensor([True, False, True])
+    pixel = torch.tensor([[0.0, 0.0, 0.0], [0.7, 0.7, 0.7], [0.5, 0.5, 0.1]], dtype=torch.float64)
+    background = torch.tensor([[0.9, 0.9, 0.9], [0.1, 0.1, 0.4], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    distance = torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64)
+    # colour: ray 0 against its pixel: |(0.3, 0.4, 0)| = 0.5; ray 1 against its background: 0.3;
+    # ray 2 against its pixel: 0.4. Depth: ray 0 only (ray 2 has T_N = 0.5): 3 * |1.2 - 1.0| = 0.6.
+    # Surface colour: ray 0 |(0.2, 0.4, 0)| = sqrt(0.2), ray 2: 0.4 (ray 1 is negative), times 0.5.
+    expected = (0.5 + 0.3 + 0.4 + 3.0 * 0.2 + 0.5 * (math.sqrt(0.2) + 0.4)) / 4  # 4 rays drawn, one missed the box
+    got = losses.total_loss(out, positive, pixel, background, distance, WEIGHTS, batch_size=4)
+    assert float(got) == pytest.approx(expected, abs=1e-6)
+    without_depth = losses.total_loss(out, positive, pixel, background, None, WEIGHTS, batch_size=4)
+    assert float(without_depth) == pytest.approx(expected - 3.0 * 0.2 / 4, abs=1e-6)
+    paper = OmegaConf.merge(WEIGHTS, {"surface_colour_weight": 0.0})
+    assert float(losses.total_loss(out, positive, pixel, background, distance, paper, batch_size=4)) == \
+        pytest.approx((0.5 + 0.3 + 0.4 + 0.6) / 4, abs=1e-6)
+
+
+def test_depth_term_needs_a_positive_opaque_ray_with_depth():
+    positive = torch.tensor([True, True, True, False])
+    depth = torch.tensor([0.5, 0.0, 0.5, 0.5])
+    transmittance = torch.tensor([5e-5, 5e-5, 2e-4, 5e-5])
+    assert losses.depth_supervised(positive, depth, transmittance, 1e-4).tolist() == [True, False, False, False]
+    assert losses.depth_error(torch.tensor([0.7, 9.0, 9.0, 9.0]), depth, torch.tensor([True, False, False, False])).tolist() \
+        == pytest.approx([0.2, 0.0, 0.0, 0.0])
+
+
+def test_surface_colour_term_reaches_the_colours_only():
+    """Through :func:`render_rays`' surface colour, the gradient reaches the sample colours but
+    not the densities (its weights are constants)."""
+    from objnerf.train.render import compositing_weights, sum_by_ray
+
+    sigmas = torch.tensor([2.0, 5.0], requires_grad=True)
+    colours = torch.tensor([[0.2, 0.2, 0.2], [0.8, 0.8, 0.8]], requires_grad=True)
+    ray_indices = torch.tensor([0, 0])
+    weights, _ = compositing_weights(sigmas, torch.full((2,), 0.1), ray_indices, 1)
+    opacity = sum_by_ray(weights, ray_indices, 1)
+    fixed = weights.detach() / opacity.detach()[ray_indices]
+    surface = sum_by_ray(fixed[:, None] * colours, ray_indices, 1)
+    losses.surface_colour_error(surface, torch.zeros(1, 3), torch.tensor([True])).sum().backward()
+    assert sigmas.grad is None or torch.all(sigmas.grad == 0)
+    assert torch.all(colours.grad > 0)
+
+
+def test_metrics_by_hand():
+    assert metrics.iou(3, 4) == 0.75 and metrics.iou(0, 0) == 1.0
+    assert metrics.mask_iou(np.zeros(4, bool), np.zeros(4, bool)) == 1.0  # the same convention for masks
+    assert math.isnan(metrics.depth_mae(0.0, 0)) and metrics.depth_mae(0.6, 3) == pytest.approx(0.2)
+    assert metrics.psnr(0.04, 4) == pytest.approx(20.0)
+
+
+def test_pooled_metrics_weigh_views_by_their_pixels():
+    """Two views: a 2-pixel object rendered right, and an 8-pixel one half covered. Pooled IoU is
+    (2 + 4) / (2 + 8) = 0.6, not the mean of 1.0 and 0.5."""
+    def view(truth_pixels: int, rendered_pixels: int, depth_error: float):
+        truth = np.zeros(10, bool)
+        truth[:truth_pixels] = True
+        opacity = np.zeros(10, np.float32)
+        opacity[:rendered_pixels] = 0.9
+        true_depth = np.where(truth, 1.0, 0.0)
+        rendered_depth = np.where(opacity > 0, 1.0 + depth_error, 0.0).astype(np.float32)
+        colour = np.zeros((10, 3), np.float32)
+        return score_view(RenderedView(colour, opacity, rendered_depth), truth, true_depth, np.zeros((10, 3)), 0.5)
+
+    pooled = pooled_metrics([view(2, 2, 0.01), view(8, 4, 0.04)])
+    assert pooled["iou"] == pytest.approx(0.6)
+    assert pooled["depth_mae_cm"] == pytest.approx(100 * (2 * 0.01 + 4 * 0.04) / 6, rel=1e-5)
+
+
+class HalfSpaceField:
+    """Density ``inside`` where x < 0.5, else 0."""
+
+    def __init__(self, inside: float):
+        self.inside = inside
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        return torch.where(positions[:, 0] < 0.5, self.inside, 0.0)
+
+
+def test_occupancy_grid_update_rule():
+    aabb = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    step = 0.01
+    grid = OccupancyGrid(aabb, 4, step, decay=0.9, threshold_opacity=0.01)
+    threshold = -math.log(0.99) / step  # about 1.005
+    generator = torch.Generator().manual_seed(0)
+    assert not grid.warm and grid.is_occupied(torch.tensor([[0.9, 0.9, 0.9]])).all()
+    grid.update(HalfSpaceField(100.0), generator)
+    x_cell = torch.arange(64) % 4  # cells 0 and 1 along x lie in x < 0.5
+    assert torch.equal(grid.density, torch.where(x_cell < 2, 100.0, 0.0))
+    assert torch.equal(grid.occupied, x_cell < 2) and grid.warm
+    grid.update(HalfSpaceField(0.0), generator)  # the field emptied: the estimate decays
+    assert torch.allclose(grid.density, torch.where(x_cell < 2, 90.0, 0.0))
+    grid.update(HalfSpaceField(0.5), generator)  # a fresh 0.5 is below the decayed 81: the estimate keeps 81
+    assert torch.allclose(grid.density, torch.where(x_cell < 2, 81.0, 0.0))
+    assert float(grid.density.mean()) > threshold and torch.equal(grid.occupied, x_cell < 2)
+    young = OccupancyGrid(aabb, 4, step, decay=0.9, threshold_opacity=0.01)
+    young.update(HalfSpaceField(0.5), generator)  # all below the threshold: the cells above the mean stay
+    assert 0.5 < threshold and float(young.density.mean()) == pytest.approx(0.25)
+    assert torch.equal(young.occupied, x_cell < 2)
+    restored = OccupancyGrid(aabb, 4, step, decay=0.9, threshold_opacity=0.01)
+    restored.load_state_dict(grid.state_dict())
+    assert restored.warm and torch.equal(restored.occupied, grid.occupied)
+
+
+def test_point_triangle_distance_against_dense_sampling():
+    """Against the minimum over a dense barycentric sampling of each triangle (an upper bound
+    that converges to the distance), for points above faces, beyond edges and past corners."""
+    rng = np.random.default_rng(3)
+    triangles = rng.normal(size=(5, 3, 3))
+    points = rng.normal(size=(40, 3)) * 2.0
+    n = 200
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    keep = u + v <= 1
+    u, v = u[keep], v[keep]
+    samples = np.concatenate([(1 - u - v)[:, None] * t[0] + u[:, None] * t[1] + v[:, None] * t[2] for t in triangles])
+    brute = np.sqrt(((points[:, None, :] - samples[None]) ** 2).sum(-1)).min(1)
+    exact = point_triangle_distance(points, triangles)
+    spacing = max(np.linalg.norm(t[i] - t[j]) for t in triangles for i in range(3) for j in range(3)) / (n - 1)
+    assert np.all(exact <= brute + 1e-12)
+    assert np.all(brute - exact <= spacing)
+    # a point straight above a face's interior is at its height; one beyond a corner at the corner
+    flat = np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    assert point_triangle_distance(np.array([[0.2, 0.2, 0.3], [-3.0, -4.0, 0.0]]), flat) == pytest.approx([0.3, 5.0])
