@@ -257,7 +257,10 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
 
 
 @pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
-                                           ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split")])
+                                           ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split"),
+                                           ("train.adam_betas=[0.9]", "train.adam_betas"),
+                                           ("train.occupancy_threshold=1", "train.occupancy_threshold"),
+                                           ("train.surface_colour_weight=-1", "train.surface_colour_weight")])
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)
     assert result.returncode == 2, result.stderr[-2000:]

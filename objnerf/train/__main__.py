@@ -59,10 +59,14 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError("train.n_views", f"must be null (every view) or at least 1, got {t.n_views}")
     if t.kernels not in KERNELS:
         raise ConfigError("train.kernels", f"unknown kernels {t.kernels!r}; allowed: {', '.join(KERNELS)}")
-    for key in ("occupancy_decay", "occupancy_threshold", "depth_max_transmittance", "early_stop_transmittance",
-                "lr_end_fraction"):
+    for key in ("occupancy_decay", "depth_max_transmittance", "early_stop_transmittance", "lr_end_fraction"):
         if not 0 <= t[key] <= 1:
             raise ConfigError(f"train.{key}", f"must be in [0, 1], got {t[key]}")
+    if not 0 < t.occupancy_threshold < 1:
+        raise ConfigError("train.occupancy_threshold", f"must be in (0, 1), got {t.occupancy_threshold}")
+    for key in ("adam_betas", "extrinsics_adam_betas"):
+        if len(t[key]) != 2 or not all(0 <= beta < 1 for beta in t[key]):
+            raise ConfigError(f"train.{key}", f"must be two numbers in [0, 1), got {list(t[key])}")
     if not 0 < cfg.eval.opacity_threshold < 1:
         raise ConfigError("eval.opacity_threshold", f"must be in (0, 1), got {cfg.eval.opacity_threshold}")
     if cfg.eval.split not in ("test", "train"):
