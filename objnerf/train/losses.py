@@ -8,7 +8,7 @@ sums as means over the rays drawn.
 - :func:`depth_supervised`: which rays the depth term sees (``R_p``, depth known, ``T_N < 1e-4``);
 - :func:`depth_error`: ``|D_hat(r) - d_gt(r)|`` on those rays (``L_depth``);
 - :func:`surface_colour_error` (ours): the colour where the ray ends against the pixel colour,
-  on positive rays, without the background and without touching the density;
+  on positive rays, without the background and without pushing the opacity;
 - :func:`total_loss`: their weighted sum over a batch, as the trainer takes it.
 """
 
@@ -69,7 +69,8 @@ def surface_colour_error(surface_colour: torch.Tensor, target: torch.Tensor, pos
     and nothing in it moves the field out: the dark box of ``tests/test_objects.py`` trains to
     IoU 0.68 this way. This term asks the surface colour for the pixel colour whatever the
     opacity and the background are, so the sigmoid stays where the pixel colours are. It
-    leaves the density to the paper's terms (the weights are constants in it).
+    never pushes the opacity (the weights are constants in it); its gradient reaches the shared
+    encoding only through the geometry features the colour MLP reads, as the colour term's does.
 
     >>> error = surface_colour_error(torch.tensor([[0.2, 0.2, 0.5], [0.9, 0.9, 0.9]]), torch.full((2, 3), 0.2),
     ...                              torch.tensor([True, False]))
