@@ -18,7 +18,7 @@ $(STAMP): environment.lock pyproject.toml
 	# --no-deps: the lock is complete, and nothing it names may pull another torch build.
 	$(BIN)/python -m pip install --quiet --no-deps -r environment.lock
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
-	$(BIN)/python -c "import torch, bpy, pycolmap, snakemake, hydra, cv2, OpenEXR; print('environment ok: torch', torch.__version__)"
+	$(BIN)/python -c "import torch, bpy, pycolmap, snakemake, hydra, cv2, OpenEXR, skimage.measure, trimesh; print('environment ok: torch', torch.__version__)"
 	$(BIN)/python -m objnerf.train.fused   # compile the fused CPU kernels once (about a minute)
 	touch $@
 

@@ -1,19 +1,27 @@
-"""``python -m objnerf.bench out=FILE.json``: speed of the default (fused) path against the plain
-PyTorch reference, measured in one run on the same inputs.
+"""``python -m objnerf.bench out=FILE.json``: how fast training is, the default (fused) path
+against the plain PyTorch reference measured in the same run on the same inputs.
 
-- ``encoding_points_per_s``: hash encoding forward + backward at the paper's configuration,
-  262144 random points, median of 5 repeats;
-- ``train_samples_per_s`` / ``train_rays_per_s``: full training steps (sampling, encoding, MLPs,
-  compositing, backward, optimiser) at the paper's configuration with 4096 rays a step, median
-  over steps after a warm-up, on a small rendered cup dataset; ``grid_update_s``: one refresh of
-  the occupancy grid, timed apart (after every one of the first 64 steps, then every 16th);
-- ``mlp_bfloat16_speedup``: the default step with bfloat16 MLPs over the same with float32
-  MLPs, alternating step by step on one trainer (null without AMX);
-- ``time_to_quality_s``: training wall seconds until the cup (hemisphere radius 0.6, 100
-  training views, depth on) first reaches depth MAE <= 1 cm and IoU >= 0.95 on its test views,
-  checked every ``check_every_s`` seconds of training up to ``budget_s``; null if never.
+It renders the bench's cup once (``results/bench-data``: hemisphere radius 0.6, 100 training
+views at ``ttq_width`` x ``ttq_height``, 10 test views), then:
 
-``quick=true`` skips time-to-quality and uses fewer steps (for a smoke check).
+1. **The paper's schedule** (``paper_schedule_s``): the default config, the paper's 2000 steps of
+   4096 rays, timed step by step (optimisation and occupancy-grid refreshes; not the
+   evaluations below). On the way, **time to quality** (``time_to_quality_s``): the training
+   seconds until the test views first reach depth MAE <= 1 cm and IoU >= 0.95, evaluated every
+   ``check_every_s`` seconds of training (null if not within ``budget_s``). ``peak_rss_mb``: the
+   process's largest resident memory by the end of this run (a default training run and its
+   evaluations; the bench measures it before anything else can raise it).
+2. **Steady state** (``train_samples_per_s``, ``train_rays_per_s``): on that trained field, after
+   the occupancy grid has long settled, steps alternate between the default path, the plain
+   float32 reference and the default path with float32 MLPs, so that the machine's drift
+   cancels; medians of samples through the field (forward and backward) per second of whole
+   steps. ``mlp_bfloat16_speedup`` is the default over its float32-MLP twin (null without AMX).
+   ``grid_update_s``: one occupancy-grid refresh with each path.
+3. **Encoding** (``encoding_points_per_s``): the hash encoding's forward and backward on 262144
+   random points, median of 5 repeats.
+
+``quick=true`` (a smoke check): a 160 x 120 cup with 20 views, a 40-step schedule, 3 steps of
+each path, no time to quality.
 """
 
 from __future__ import annotations
@@ -21,7 +29,10 @@ from __future__ import annotations
 import math
 import os
 import platform
+import resource
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -44,6 +55,113 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}{gpu}, {platform.system()} {platform.machine()}"
 
 
+def peak_rss_mb() -> float:
+    """This process's largest resident memory so far (Linux reports kilobytes)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) -> Path:
+    """A cup dataset (hemisphere radius 0.6), rendered once and reused by later bench runs. In a
+    child process, so that Blender's memory stays out of ``peak_rss_mb``."""
+    if (out / "transforms.json").exists():
+        return out
+    command = [sys.executable, "-m", "objnerf.render", f"out_dir={out}", "scene=single", "scene.object=cup",
+               "cameras.radius=0.6", f"cameras.n_train={n_train}", f"cameras.n_test={n_test}",
+               f"render.width={width}", f"render.height={height}", "render.samples=8"]
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise SystemExit(f"bench: rendering its cup failed: {result.stderr.strip().splitlines()[-1:]}")
+    return out
+
+
+def train_config(data: Path, steps: int) -> DictConfig:
+    return compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={steps}",
+                             "eval.previews=0"])
+
+
+def evaluate_now(cfg: DictConfig, trainer) -> dict:
+    from objnerf.train.evaluate import evaluate_run
+
+    with tempfile.TemporaryDirectory() as scratch:
+        metrics = evaluate_run(cfg, trainer, Path(scratch))
+    return {"iou": metrics["iou"],  # NaN (nothing rendered yet) is not JSON
+            "depth_mae_cm": None if math.isnan(metrics["depth_mae_cm"]) else metrics["depth_mae_cm"]}
+
+
+def paper_schedule(data: Path, steps: int, budget_s: float | None, check_every_s: float):
+    """Trains the default config for ``steps`` steps, timing each (optimisation and grid
+    refresh); with ``budget_s``, evaluates every ``check_every_s`` training seconds until the
+    quality targets are met or the budget is spent. Returns the trainer, the training seconds,
+    the time to quality (None if not reached or not checked) and the checks made."""
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = train_config(data, steps)
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    trained, next_check, reached, checks = 0.0, check_every_s, None, []
+    for _ in range(steps):
+        start = time.perf_counter()
+        _, samples = trainer.train_step()
+        trained += time.perf_counter() - start
+        trainer.samples_seen += samples
+        if budget_s is not None and reached is None and trained <= budget_s and trained >= next_check:
+            next_check = trained + check_every_s
+            check = {"train_seconds": trained, "step": trainer.step_index, **evaluate_now(cfg, trainer)}
+            checks.append(check)
+            print(f"  {trained:6.1f} s trained (step {trainer.step_index}): depth MAE {check['depth_mae_cm']} cm, "
+                  f"IoU {check['iou']:.4f}", flush=True)
+            if check["depth_mae_cm"] is not None and check["depth_mae_cm"] <= TTQ_MAE_CM and check["iou"] >= TTQ_IOU:
+                reached = trained
+    return trainer, trained, reached, checks
+
+
+PATHS = ("default", "reference", "default_float32_mlp")
+
+
+def use_path(trainer, path: str) -> None:
+    field = trainer.field
+    if path == "default":
+        field.use_kernels(True)
+    elif path == "reference":
+        field.use_kernels(False)
+    else:
+        field.use_kernels(True, mlp_dtype=torch.float32)
+
+
+def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
+    """Samples/s and rays/s of whole steps (sampling, encoding, MLPs, compositing, backward,
+    optimiser) on a settled field, the paths alternating step by step (:data:`PATHS`), and the
+    seconds of one occupancy-grid refresh with each. The field is left on the default path."""
+    samples_per_s = {path: [] for path in PATHS}
+    counts = []
+    rays_per_s = {path: [] for path in PATHS}
+    paths = PATHS if trainer.field.fused and trainer.field.mlp_dtype != torch.float32 else PATHS[:2]
+    for _ in range(steps_each):
+        for path in paths:
+            use_path(trainer, path)
+            rays = trainer.rays_per_step
+            start = time.perf_counter()
+            _, samples = trainer.optimise()
+            seconds = time.perf_counter() - start
+            trainer.step_index += 1  # no grid refresh inside the timed steps: they are timed apart
+            samples_per_s[path].append(samples / seconds)
+            counts.append(samples)
+            rays_per_s[path].append(rays / seconds)
+    grid_s = {}
+    for path in PATHS[:2]:
+        use_path(trainer, path)
+        times = []
+        for _ in range(grid_repeats):
+            start = time.perf_counter()
+            trainer.grid.update(trainer.field, trainer.generator)
+            times.append(time.perf_counter() - start)
+        grid_s[path] = statistics.median(times)
+    use_path(trainer, "default")
+    median = {path: statistics.median(v) for path, v in samples_per_s.items() if v}
+    return {"samples": median, "samples_per_step": statistics.median(counts), "rays": {path: statistics.median(v) for path, v in rays_per_s.items() if v},
+            "grid": grid_s,
+            "bfloat16": median["default"] / median["default_float32_mlp"] if "default_float32_mlp" in median else None}
+
+
 def encoding_throughput(implementation: str, repeats: int) -> float:
     """Points/s of the hash encoding's forward + backward, built from the composed default
     config (``conf/train/default.yaml``: the paper's Table I)."""
@@ -61,122 +179,36 @@ def encoding_throughput(implementation: str, repeats: int) -> float:
     return ENCODING_POINTS / statistics.median(times[1:])
 
 
-def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) -> Path:
-    """A cup dataset (hemisphere radius 0.6), rendered once and reused by later bench runs."""
-    if (out / "transforms.json").exists():
-        return out
-    from objnerf.render.__main__ import render_dataset
-
-    cfg = compose("render", [f"out_dir={out}", "scene=single", "scene.object=cup", "cameras.radius=0.6",
-                             f"cameras.n_train={n_train}", f"cameras.n_test={n_test}", f"render.width={width}",
-                             f"render.height={height}", "render.samples=8"])
-    return render_dataset(cfg)
-
-
-def timed_step(trainer) -> tuple[int, float, float | None]:
-    """One training step: its samples, the seconds of its optimisation (sampling, encoding, MLPs,
-    compositing, backward, optimiser), and those of the occupancy-grid refresh after it (None
-    when none was due)."""
-    start = time.perf_counter()
-    _, samples = trainer.optimise()
-    seconds = time.perf_counter() - start
-    start = time.perf_counter()
-    refreshed = trainer.finish_step()
-    return samples, seconds, (time.perf_counter() - start) if refreshed else None
-
-
-def train_step_throughput(data: Path, implementation: str, steps: int, warmup: int) -> tuple[float, float, float]:
-    """Median samples/s and rays/s of the optimisation step (sampling, encoding, MLPs,
-    compositing, backward, optimiser), and the median seconds of an occupancy-grid refresh,
-    timed apart: early in training it runs after every step, later after every 16th."""
-    from objnerf.train.trainer import Trainer, prepare
-
-    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.kernels={implementation}",
-                            f"train.steps={warmup + steps}"])
-    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    samples_per_s, rays_per_s, grid_seconds = [], [], []
-    for step in range(warmup + steps):
-        samples, seconds, grid = timed_step(trainer)
-        if grid is not None:
-            grid_seconds.append(grid)
-        if step >= warmup:
-            samples_per_s.append(samples / seconds)
-            rays_per_s.append(cfg.train.rays_per_step / seconds)
-    return statistics.median(samples_per_s), statistics.median(rays_per_s), statistics.median(grid_seconds)
-
-
-def mlp_bfloat16_speedup(data: Path, steps: int, warmup: int) -> float | None:
-    """Training-step samples/s with bfloat16 MLPs over float32 MLPs, measured on one trainer
-    alternating the two step by step, so the machine's drift cancels; None where the MLPs run
-    in float32 anyway (no AMX)."""
-    from objnerf.train.trainer import Trainer, prepare
-
-    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={warmup + 2 * steps}"])
-    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    networks = (trainer.field.density_net, trainer.field.colour_net)
-    fast_dtype = networks[0].compute_dtype
-    if fast_dtype == torch.float32:
-        return None
-    rates: dict[torch.dtype, list[float]] = {torch.float32: [], fast_dtype: []}
-    for step in range(warmup + 2 * steps):
-        dtype = (torch.float32, fast_dtype)[step % 2]
-        for network in networks:
-            network.compute_dtype = dtype
-        samples, seconds, _ = timed_step(trainer)
-        if step >= warmup:
-            rates[dtype].append(samples / seconds)
-    return statistics.median(rates[fast_dtype]) / statistics.median(rates[torch.float32])
-
-
-def time_to_quality(data: Path, budget_s: float, check_every_s: float) -> tuple[float | None, list[dict]]:
-    """Training seconds until the test-view metrics first meet the targets (None if not within
-    ``budget_s``), and every check made on the way."""
-    from objnerf.train.evaluate import evaluate_run
-    from objnerf.train.trainer import Trainer, prepare
-
-    cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.depth=true",
-                            "eval.previews=0"])
-    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    trained, next_check, checks = 0.0, check_every_s, []
-    while trained < budget_s and trainer.step_index < cfg.train.steps:
-        start = time.perf_counter()
-        trainer.train_step()
-        trained += time.perf_counter() - start
-        if trained >= next_check:
-            next_check += check_every_s
-            with tempfile.TemporaryDirectory() as scratch:
-                metrics = evaluate_run(cfg, trainer, Path(scratch))
-            checks.append({"train_seconds": trained, "step": trainer.step_index, "iou": metrics["iou"],
-                           # NaN (nothing rendered yet) is not JSON
-                           "depth_mae_cm": None if math.isnan(metrics["depth_mae_cm"]) else metrics["depth_mae_cm"]})
-            print(f"  {trained:6.1f} s trained (step {trainer.step_index}): depth MAE {metrics['depth_mae_cm']:.3f} cm, "
-                  f"IoU {metrics['iou']:.4f}")
-            if metrics["depth_mae_cm"] <= TTQ_MAE_CM and metrics["iou"] >= TTQ_IOU:
-                return trained, checks
-    return None, checks
-
-
 def run(cfg: DictConfig) -> dict:
     quick = cfg.quick
     data_root = Path(os.environ.get("OBJNERF_BENCH_DATA", "results/bench-data"))
-    result = {"machine": machine(), "encoding_points_per_s": {}, "train_samples_per_s": {}, "train_rays_per_s": {},
-              "grid_update_s": {}}
-    for implementation, label in (("auto", "default"), ("reference", "reference")):
-        result["encoding_points_per_s"][label] = encoding_throughput(implementation, repeats=3 if quick else 5)
-    small = render_cup(data_root / "cup-160x120", 20, 2, 160, 120)
-    steps, warmup = (5, 3) if quick else (15, 5)
-    for implementation, label in (("auto", "default"), ("reference", "reference")):
-        samples, rays, grid = train_step_throughput(small, implementation, steps, warmup)
-        result["train_samples_per_s"][label] = samples
-        result["train_rays_per_s"][label] = rays
-        result["grid_update_s"][label] = grid
-    result["mlp_bfloat16_speedup"] = mlp_bfloat16_speedup(small, steps, warmup)
-    result["time_to_quality_s"] = None
-    if not quick:
-        width, height = cfg.ttq_width, cfg.ttq_height
-        full = render_cup(data_root / f"cup-{width}x{height}", 100, 10, width, height)
-        result["time_to_quality_s"], result["time_to_quality_checks"] = time_to_quality(full, cfg.budget_s, cfg.check_every_s)
-        result["time_to_quality_dataset"] = f"cup, radius 0.6, 100 training views, {width}x{height}, 10 test views"
+    width, height, views, tests = (160, 120, 20, 2) if quick else (cfg.ttq_width, cfg.ttq_height, 100, 10)
+    data = render_cup(data_root / f"cup-{width}x{height}-{views}", views, tests, width, height)
+    default = compose("train", ["data=unused", "object=unused", "out_dir=unused"]).train
+    steps = 40 if quick else default.steps
+    print(f"paper schedule: {steps} steps of {default.rays_per_step} rays", flush=True)
+    trainer, schedule_s, ttq, checks = paper_schedule(data, steps, None if quick else cfg.budget_s, cfg.check_every_s)
+    result = {"machine": machine(), "dataset": f"cup, radius 0.6, {views} training views, {width}x{height}, {tests} test views",
+              "paper_schedule_s": schedule_s, "peak_rss_mb": peak_rss_mb(),
+              "paper_schedule": {"steps": steps, "rays_per_step": default.rays_per_step,
+                                 "mean_samples_per_step": trainer.samples_seen / max(trainer.step_index, 1)},
+              "time_to_quality_s": ttq, "time_to_quality_checks": checks}
+    # the default batch is the paper's unless train.samples_per_step is set; then its schedule too
+    if default.samples_per_step is None:
+        result["default_batch_schedule_s"] = schedule_s
+    else:
+        raise SystemExit("bench: time the default batch's schedule too (train.samples_per_step is set)")
+    result["final_metrics"] = evaluate_now(train_config(data, steps), trainer)
+    print("steady state: the paths alternating", flush=True)
+    steady = steady_state(trainer, 3 if quick else 10, 2 if quick else 5)
+    result["steady_state_from_step"] = steps
+    result["steady_state_samples_per_step"] = steady["samples_per_step"]
+    result["train_samples_per_s"] = {k: steady["samples"][k] for k in ("default", "reference")}
+    result["train_rays_per_s"] = {k: steady["rays"][k] for k in ("default", "reference")}
+    result["grid_update_s"] = steady["grid"]
+    result["mlp_bfloat16_speedup"] = steady["bfloat16"]
+    result["encoding_points_per_s"] = {label: encoding_throughput(implementation, 3 if quick else 5)
+                                       for implementation, label in (("auto", "default"), ("reference", "reference"))}
     result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
                         for k in ("encoding_points_per_s", "train_samples_per_s")}
     return result
@@ -192,8 +224,10 @@ def table(result: dict) -> str:
     speedup = result["mlp_bfloat16_speedup"]
     rows.append(f"| mlp_bfloat16_speedup (same trainer, alternating) | {'n/a' if speedup is None else f'{speedup:.2f}x'} | | |")
     ttq = result["time_to_quality_s"]
-    rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.0f}'} | | |")
-    return "\n".join(rows) + f"\n\nmachine: {result['machine']}"
+    rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.1f}'} | | |")
+    rows.append(f"| paper_schedule_s ({result['paper_schedule']['steps']} steps) | {result['paper_schedule_s']:.1f} | | |")
+    rows.append(f"| peak_rss_mb | {result['peak_rss_mb']:.0f} | | |")
+    return "\n".join(rows) + f"\n\ndataset: {result['dataset']}\nmachine: {result['machine']}"
 
 
 @stage_main("bench")

@@ -202,12 +202,23 @@ class HashGrid:
 
 
 @dataclass
+class RobustMasks:
+    method: str = MISSING  # agreement | trimmed
+    warmup_fraction: float = MISSING
+    empty_opacity: float = MISSING
+    solid_opacity: float = MISSING
+    inlier_quantile: float = MISSING
+
+
+@dataclass
 class TrainSettings:
     steps: int = MISSING
     rays_per_step: int = MISSING  # fixed batch; with samples_per_step, the first step's batch
     samples_per_step: Optional[int] = MISSING  # null: fixed rays_per_step; N: Instant-NGP's adaptive batch
     max_rays_per_step: int = MISSING
     positive_fraction: Optional[float] = MISSING  # null: uniform draw (the paper); f: stratified, ours
+    robust_masks: bool = MISSING  # ours: ignore rays whose mask the field confidently disputes
+    robust: RobustMasks = field(default_factory=RobustMasks)
     n_views: Optional[int] = MISSING  # null: every training view; else the first n_views
     depth: bool = MISSING
     depth_weight: float = MISSING
@@ -238,6 +249,14 @@ class TrainSettings:
 
 
 @dataclass
+class MeshSettings:
+    resolution: int = MISSING
+    level_opacity: float = MISSING
+    samples: int = MISSING
+    visibility_tolerance_m: float = MISSING
+
+
+@dataclass
 class EvalSettings:
     split: str = MISSING  # test | train
     test_poses: str = MISSING  # estimated | ground_truth
@@ -245,6 +264,7 @@ class EvalSettings:
     max_views: Optional[int] = MISSING
     previews: int = MISSING
     opacity_threshold: float = MISSING
+    mesh: MeshSettings = field(default_factory=MeshSettings)
 
 
 # ----------------------------------------------------------------------------- stage apps

@@ -75,12 +75,14 @@ class Frame:
 @dataclass
 class SceneObject:
     """An object of interest. ``aabb`` encloses it loosely (what training uses); ``aabb_tight``
-    is its true extent. Both are ``[[x0, y0, z0], [x1, y1, z1]]`` in world metres."""
+    is its true extent. Both are ``[[x0, y0, z0], [x1, y1, z1]]`` in world metres. ``mesh_path``:
+    its true surface (``meshes/NAME.ply``, world frame), where the dataset has one."""
 
     id: int
     name: str
     aabb: np.ndarray
     aabb_tight: np.ndarray
+    mesh_path: Path | None = None
 
 
 @dataclass
@@ -197,7 +199,7 @@ def load_dataset(path: Path | str, check_files: bool = True) -> Dataset:
         w=check.integer(data, "w", positive=True), h=check.integer(data, "h", positive=True))
     depth_scale = check.number(data, "depth_unit_scale_factor", default=1.0, positive=True)
 
-    objects = _load_objects(check, data)
+    objects = _load_objects(check, data, root)
     raw_frames = check.get(data, "frames", "")
     if not isinstance(raw_frames, list) or not raw_frames:
         raise check.fail("frames", "must be a non-empty list")
@@ -215,7 +217,7 @@ def load_dataset(path: Path | str, check_files: bool = True) -> Dataset:
     return dataset
 
 
-def _load_objects(check: _Checker, data: dict) -> list[SceneObject]:
+def _load_objects(check: _Checker, data: dict, root: Path) -> list[SceneObject]:
     raw_objects = check.get(data, "objects", "")
     if not isinstance(raw_objects, list) or not raw_objects:
         raise check.fail("objects", "must be a non-empty list")
@@ -236,7 +238,11 @@ def _load_objects(check: _Checker, data: dict) -> list[SceneObject]:
             raise check.fail(f"{where}id", f"id {obj_id} is used twice")
         if any(o.name == name for o in objects):
             raise check.fail(f"{where}name", f"name {name!r} is used twice")
-        objects.append(SceneObject(id=obj_id, name=name, aabb=aabb, aabb_tight=tight))
+        mesh = check.string(raw, "mesh_path", where) if "mesh_path" in raw else None
+        if mesh is None and (root / "meshes" / f"{name}.ply").exists():  # datasets rendered before the key
+            mesh = f"meshes/{name}.ply"
+        objects.append(SceneObject(id=obj_id, name=name, aabb=aabb, aabb_tight=tight,
+                                   mesh_path=None if mesh is None else (root / mesh).resolve()))
     return objects
 
 
@@ -281,6 +287,9 @@ def validate_files(dataset: Dataset, file: Path) -> None:
     width, height = dataset.intrinsics.w, dataset.intrinsics.h
     declared = np.array(sorted({0, *(obj.id for obj in dataset.objects)}), dtype=np.uint16)
     seen_instance_files: set[Path] = set()
+    for index, obj in enumerate(dataset.objects):
+        if obj.mesh_path is not None:
+            _require_file(obj.mesh_path, f"{file}: objects[{index}].mesh_path")
     for index, frame in enumerate(dataset.frames):
         where = f"{file}: frames[{index}]"
         _require_file(frame.image_path, f"{where}.file_path")
@@ -363,7 +372,8 @@ def dataset_to_json(dataset: Dataset, root: Path | None = None) -> dict[str, Any
         "depth_unit_scale_factor": dataset.depth_unit_scale_factor,
         "frames": frames,
         "objects": [{"id": o.id, "name": o.name, "aabb": np.asarray(o.aabb).tolist(),
-                     "aabb_tight": np.asarray(o.aabb_tight).tolist()} for o in dataset.objects],
+                     "aabb_tight": np.asarray(o.aabb_tight).tolist(),
+                     **({"mesh_path": rel(o.mesh_path)} if o.mesh_path is not None else {})} for o in dataset.objects],
         "provenance": dataset.provenance,
         **dataset.extra,
     }

@@ -12,7 +12,8 @@ Paths (under the results folder):
 - ``datasets/{scene}/poses_{poses}``: ``ideal``, ``noise-t{metres}-r{degrees}-s{seed}`` or
   ``sfm``; ``datasets/{scene}/poses_{poses}__masks_{masks}``: ``ideal``,
   ``noise-{iou}-s{seed}`` or ``segmenter``;
-- ``runs/{scene}/poses_{poses}__masks_{masks}/{split}/{object}_v{views}_d{depth}_x{extr}_s{seed}``.
+- ``runs/{scene}/poses_{poses}__masks_{masks}/{split}/{object}_v{views}_d{depth}_x{extr}_s{seed}``,
+  with ``_robust`` appended for the mask-robust training mode (``train.robust_masks``).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class ExperimentAxes:
     sigma_t_cm: list[float] = field(default_factory=lambda: [0.0])
     sigma_r_deg: list[float] = field(default_factory=lambda: [0.0])
     extrinsics: list[bool] = field(default_factory=lambda: [False])
+    robust: list[bool] = field(default_factory=lambda: [False])  # train.robust_masks
 
 
 @dataclass
@@ -116,6 +118,7 @@ class Run:
     depth: bool
     extrinsics: bool
     seed: int
+    robust: bool
     axes: tuple  # (name, value) pairs of this run's position on its experiment's axes
 
     @property
@@ -125,7 +128,8 @@ class Run:
     @property
     def run_dir(self) -> str:
         return (f"runs/{self.scene}/poses_{self.poses}__masks_{self.masks}/{self.split}/"
-                f"{self.object}_v{self.n_views}_d{int(self.depth)}_x{int(self.extrinsics)}_s{self.seed}")
+                f"{self.object}_v{self.n_views}_d{int(self.depth)}_x{int(self.extrinsics)}_s{self.seed}"
+                + ("_robust" if self.robust else ""))
 
 
 def _number(value: float) -> str:
@@ -160,11 +164,12 @@ def expand(experiment: Experiment) -> list[Run]:
         else:
             mask_settings.append((kind, kind, {}))
     runs = []
-    for (scene, obj, scene_axes), (poses, pose_kind, pose_axes), (masks, mask_kind, mask_axes), n_views, depth, extr, seed in \
-            itertools.product(scenes, pose_settings, mask_settings, axes.n_views, axes.depth, axes.extrinsics, axes.seed):
+    for (scene, obj, scene_axes), (poses, pose_kind, pose_axes), (masks, mask_kind, mask_axes), n_views, depth, extr, seed, \
+            robust in itertools.product(scenes, pose_settings, mask_settings, axes.n_views, axes.depth, axes.extrinsics,
+                                        axes.seed, axes.robust):
         values = {"poses_kind": pose_kind, "masks_kind": mask_kind, **scene_axes, **pose_axes, **mask_axes}
         runs.append(Run(experiment.name, scene, poses, masks, experiment.eval_split, obj, n_views, depth, extr, seed,
-                        tuple(sorted(values.items()))))
+                        robust, tuple(sorted(values.items()))))
     return list(dict.fromkeys(runs))
 
 
@@ -220,7 +225,7 @@ def masks_args(masks: str) -> list[str]:
     raise ValueError(f"unknown masks id {masks!r}")
 
 
-RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)")
+RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)(?P<robust>_robust)?")
 
 
 def train_args(split: str, run_name: str, profile: Profile, threads: int = 0) -> list[str]:
@@ -229,6 +234,7 @@ def train_args(split: str, run_name: str, profile: Profile, threads: int = 0) ->
         raise ValueError(f"unknown run name {run_name!r}")
     return [f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
             f"train.optimize_extrinsics={bool(int(match['extr']))}", f"seed={match['seed']}", f"eval.split={split}",
+            f"train.robust_masks={match['robust'] is not None}",
             f"train.threads={threads}", *_overrides("train.", profile.train), *_overrides("eval.", profile.eval)]
 
 

@@ -227,6 +227,16 @@ def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
         assert 0 <= opacity.min() and opacity.max() <= 1
     assert (out / "renders" / "0000_silhouette.png").exists() and (out / "config.yaml").exists()
     assert not (tmp_path / ".run.checkpoint.pt").exists()
+    # the surface, in the world frame and in metres: its box is the cup's (below the table top,
+    # which no view sees, the field may leave a little), its metrics sane
+    from objnerf.dataset import load_dataset
+    from objnerf.mesh import read_ply
+
+    mesh = read_ply(out / "mesh.ply")
+    tight = load_dataset(cup_close).object_named("cup").aabb_tight
+    assert len(mesh.faces) == metrics["mesh_faces"] > 0
+    assert np.abs(mesh.bounds() - tight)[:, :2].max() < 0.003 and np.abs(mesh.bounds() - tight).max() < 0.02, (mesh.bounds(), tight)
+    assert metrics["chamfer_cm"] < 1.0 and 0 < metrics["fscore_1cm"] <= 1 and 0.5 < metrics["observed_fraction"] <= 1
 
 
 def test_the_adaptive_batch_meets_its_sample_budget(cup_close: Path, tmp_path: Path):
@@ -529,3 +539,71 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
     speedup = bench["mlp_bfloat16_speedup"]  # null where the MLPs run in float32 anyway
     assert (speedup is None) == (not (fused_kernels_here("auto") and fast_bfloat16_here()))
     assert speedup is None or speedup > 0
+
+
+def test_the_mask_robust_mode_never_reads_the_true_masks(cup_close: Path, tmp_path: Path):
+    """Two datasets that differ only in their true instance maps (one of them blank) train to
+    bit-identical fields in the mask-robust mode, for either method: what it ignores comes from
+    the field and the given masks alone."""
+    from objnerf import io
+    from objnerf.dataset import dataset_to_json, load_dataset
+    from objnerf.train.trainer import Trainer, prepare
+
+    dataset = load_dataset(cup_close)
+    blank = tmp_path / "blank_ids.png"
+    io.write_instances(blank, np.zeros((dataset.intrinsics.h, dataset.intrinsics.w), np.uint16))
+    for frame in dataset.frames:
+        frame.gt_instance_path = blank
+    altered = tmp_path / "altered"
+    altered.mkdir()
+    io.write_json(altered / "transforms.json", dataset_to_json(dataset, altered))
+    for method in ("agreement", "trimmed"):
+        fields = []
+        for data in (cup_close, altered):
+            cfg = compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", "train.steps=30",
+                                    "train.robust_masks=true", f"train.robust.method={method}",
+                                    "train.robust.warmup_fraction=0.3", *SMALL_TRAIN])
+            trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+            for _ in range(30):
+                trainer.train_step()
+            fields.append(trainer.field.state_dict())
+        for name, value in fields[0].items():
+            assert torch.equal(value, fields[1][name]), (method, name)
+
+
+def test_the_mask_robust_mode_ignores_the_rays_the_field_disputes(cup_close: Path):
+    """After the warm-up, the loss of a batch equals the loss over the rays the rule keeps:
+    recomputed by hand from the same render (closed form: ignored rays weigh 0)."""
+    from objnerf.train import losses
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = compose("train", [f"data={cup_close}", "object=cup", "out_dir=/nonexistent", "train.steps=40",
+                            "train.robust_masks=true", "train.robust.warmup_fraction=0.5", *SMALL_TRAIN])
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    assert not trainer.robust_now()
+    for _ in range(20):
+        trainer.train_step()
+    assert trainer.robust_now()
+    seen = {}
+    original = losses.total_loss
+
+    def spy(out, positive, pixel, background, distance, weights, batch_size, ray_weights=None, robust=None):
+        seen.update(out=out, positive=positive, pixel=pixel, background=background, distance=distance)
+        return original(out, positive, pixel, background, distance, weights, batch_size, ray_weights, robust)
+
+    losses.total_loss = spy
+    try:
+        loss, _ = trainer.optimise()
+    finally:
+        losses.total_loss = original
+    out, positive = seen["out"], seen["positive"]
+    plain = original(out, positive, seen["pixel"], seen["background"], seen["distance"], cfg.train, batch_size=1024)
+    keep = ~torch.where(positive, out.opacity < cfg.train.robust.empty_opacity, out.opacity > cfg.train.robust.solid_opacity)
+    assert 0 < int(keep.sum()) <= len(keep)
+    target = torch.where(positive[:, None], seen["pixel"], seen["background"])
+    per_ray = losses.photometric_error(out.colour, target) + cfg.train.surface_colour_weight * \
+        losses.surface_colour_error(out.surface_colour, seen["pixel"], positive)
+    supervised = losses.depth_supervised(positive, seen["distance"], out.final_transmittance, cfg.train.depth_max_transmittance)
+    per_ray = per_ray + cfg.train.depth_weight * losses.depth_error(out.depth, seen["distance"], supervised)
+    assert loss == pytest.approx(float((per_ray * keep).sum()) / 1024, rel=1e-5)
+    assert float(plain) >= loss - 1e-9

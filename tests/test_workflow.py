@@ -32,8 +32,13 @@ def test_experiments_expand_from_conf_only():
     assert len(pose) == 4 * (6 + 5) * 2 * 2 * 2  # translation and rotation swept separately, zero shared; x radius
     assert {r.scene.rsplit("-r", 1)[1] for r in runs if r.experiment in ("pose_noise", "instance_noise")} == {"0.6", "1.1"}
     assert len({r.run_dir for r in runs}) < len(runs), "instance-noise IoU 1.0 reuses the baseline's runs"
+    robust = [r for r in runs if r.experiment == "mask_robust"]
+    assert len(robust) == 4 * 4 * 2 * 2 and sum(r.robust for r in robust) == 32  # objects x IoU x depth x mode
+    assert {r.run_dir for r in robust if not r.robust and r.masks != "ideal"} <= {r.run_dir for r in runs if r.experiment == "instance_noise"}
+    assert all(r.run_dir.endswith("_robust") == r.robust for r in runs)
+    assert sum(r.robust for r in runs if r.experiment == "constrained") == 4 * 2 * 2 * 2  # Table II's rows again, mask-robust
     _, smoke = study.load_profile("smoke")
-    assert {r.experiment for r in study.all_runs(smoke)} == {"baseline", "instance_noise", "pose_noise", "constrained"}
+    assert {r.experiment for r in study.all_runs(smoke)} == {"baseline", "instance_noise", "pose_noise", "constrained", "mask_robust"}
     with pytest.raises(ValueError, match="unknown"):
         study.load_profile("nope")
 
@@ -44,11 +49,15 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
     assert result.returncode == 0, result.stderr[-4000:]
     with open(results / "metrics.csv") as handle:
         rows = list(csv.DictReader(handle))
-    assert {row["experiment"] for row in rows} == {"baseline", "instance_noise", "pose_noise", "constrained"}
+    assert {row["experiment"] for row in rows} == {"baseline", "instance_noise", "pose_noise", "constrained", "mask_robust"}
     assert all(row["steps"] == "30" for row in rows)
+    robust_row = next(row for row in rows if row["experiment"] == "mask_robust")
+    assert robust_row["robust"] == "True" and robust_row["run_dir"].endswith("_robust")
+    assert all(float(row["chamfer_cm"]) >= 0 for row in rows)  # every run has its mesh scored
     pose_row = next(row for row in rows if row["experiment"] == "pose_noise")
     assert pose_row["eval_split"] == "train" and float(pose_row["pose_trans_err_cm_init"]) > 0.5
-    for name in ("table2.md", "table2.tex", "baseline.png", "instance_noise.png", "pose_noise.png", "qualitative.png"):
+    for name in ("table2.md", "table2.tex", "baseline.png", "instance_noise.png", "pose_noise.png", "mask_robust.png",
+                 "surface.md", "qualitative.png"):
         assert (results / "report" / name).stat().st_size > 0, name
     table = (results / "report" / "table2.md").read_text()
     assert "0.5 ± 0.3" in table and "Segmenter" in table  # the paper's values beside ours

@@ -11,3 +11,9 @@ amodal: true
 max_views: null  # null: every view of the split
 previews: 3      # views with preview PNGs
 opacity_threshold: 0.5   # the paper: a pixel is object where the rendered opacity exceeds this
+# R/mesh.ply and its surface metrics (objnerf/train/extract.py, objnerf/surface.py)
+mesh:
+  resolution: 256          # marching-cubes cells along the loose box's longest side
+  level_opacity: 0.5       # the surface: where one marching step of the field would have this opacity
+  samples: 50000           # points sampled on each surface for the metrics (Monte Carlo error far below 0.01 cm)
+  visibility_tolerance_m: 0.005   # a true surface point counts as seen where a training view's depth is within this of it

@@ -14,3 +14,4 @@ axes:
   n_views: [100]
   depth: [true, false]
   seed: [0]
+  robust: [false, true]   # ours: Table II's rows again with the mask-robust training mode

@@ -20,6 +20,7 @@ train:
     finest_resolution: 256
 eval:
   previews: 1
+  mesh: {resolution: 64, samples: 10000}
 experiments:
   baseline:
     objects: [cup]
@@ -34,4 +35,7 @@ experiments:
     objects: [cup, laptop]
     # structure-from-motion needs more than thumbnails: the diorama is rendered larger
     render: {width: 320, height: 240, samples: 4, texture_size: 1024}
-    axes: {n_views: [30], depth: [true]}
+    axes: {n_views: [30], depth: [true], robust: [false]}
+  mask_robust:
+    objects: [laptop]
+    axes: {target_iou: [0.8], n_views: [8], depth: [true], radius: [0.6], robust: [false, true]}

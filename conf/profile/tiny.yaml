@@ -18,6 +18,7 @@ train:
     finest_resolution: 128
 eval:
   previews: 1
+  mesh: {resolution: 32, samples: 2000}
 experiments:
   baseline:
     objects: [cup]
@@ -32,4 +33,7 @@ experiments:
     objects: [laptop]   # the largest object: still visible in 64 x 48 thumbnails
     poses: [ideal]
     masks: [segmenter]
-    axes: {n_views: [4], depth: [true]}
+    axes: {n_views: [4], depth: [true], robust: [false]}
+  mask_robust:
+    objects: [cup]
+    axes: {target_iou: [0.8], n_views: [4], depth: [true], radius: [0.6], robust: [true]}

@@ -11,6 +11,16 @@ max_rays_per_step: 262144   # Instant-NGP: the adaptive batch never exceeds 1 <<
 # expected loss stays the paper's (objnerf/train/losses.py, stratified_ray_weights).
 positive_fraction: null
 n_views: null            # null: every training view; N: the first N
+# ours (objnerf/train/losses.py, robust_ray_weights): after a warm-up, a ray whose mask label the
+# field disputes leaves the loss (a positive ray it renders nearly empty, a negative one it
+# renders partly solid), as vMAP ignores its "unknown" band. false: the paper.
+robust_masks: false
+robust:
+  method: agreement      # agreement: by the field's opacity (above); trimmed: RobustNeRF's, the worst rays of each batch leave
+  warmup_fraction: 0.2   # of train.steps before any ray is ignored: the field first learns what most views agree on
+  empty_opacity: 0.1     # agreement: a positive ray rendered below this opacity is ignored
+  solid_opacity: 0.3     # agreement: a negative ray rendered above this opacity is ignored (chosen by measurement: README, "Mask-robust training")
+  inlier_quantile: 0.9   # trimmed: the share of each batch's rays kept, those with the smallest loss
 depth: true
 depth_weight: 3.0        # the paper's w_depth
 depth_max_transmittance: 1.0e-4   # the paper: the depth term sees rays with T_N below this

@@ -174,7 +174,8 @@ def render_dataset(cfg: DictConfig) -> Path:
         for name, mesh in objects.items():
             write_ply(writer.staged(f"meshes/{name}.ply"), mesh)
             tight = mesh.bounds()
-            scene_objects.append(SceneObject(id=shapes.OBJECT_IDS[name], name=name, aabb=loose_box(tight), aabb_tight=tight))
+            scene_objects.append(SceneObject(id=shapes.OBJECT_IDS[name], name=name, aabb=loose_box(tight), aabb_tight=tight,
+                                             mesh_path=writer.final(f"meshes/{name}.ply")))
 
         views = [("train", pose) for pose in rig.train] + [("test", pose) for pose in rig.test]
         frames, seconds, keypoints, amodal_seconds, captures = [], [], [], [], []

@@ -4,7 +4,9 @@
   the run as a column and every metric of its ``metrics.json``;
 - ``figures``: ``results/report/``: ``table2.md`` and ``table2.tex`` (the paper's Table II with
   its values beside ours), ``baseline.png``, ``instance_noise.png``, ``pose_noise.png`` (the
-  paper's Figs. 7 to 9: mean over objects, error bars one standard deviation) and
+  paper's Figs. 7 to 9: mean over objects, error bars one standard deviation),
+  ``mask_robust.png`` (ours: the mask-robust mode against the paper's training over mask noise),
+  ``surface.md`` (ours: the surface metrics of every experiment beside its image metrics) and
   ``qualitative.png`` (silhouettes against the truth at rising mask noise, the paper's Fig. 1).
 """
 
@@ -36,7 +38,8 @@ NAMES = {"ideal": "Ideal", "segmenter": "Segmenter (paper: MaskRCNN)", "sfm": "S
 METRICS = ["depth_mae_cm", "iou", "psnr", "n_eval_views", "train_seconds", "steps", "samples_per_second",
            "depth_mae_cm_unnormalised", "mean_samples_per_step", "mean_rays_per_step",
            "pose_rot_err_deg_init", "pose_rot_err_deg_final", "pose_trans_err_cm_init", "pose_trans_err_cm_final",
-           "pose_rot_err_deg_final_aligned", "pose_trans_err_cm_final_aligned"]
+           "pose_rot_err_deg_final_aligned", "pose_trans_err_cm_final_aligned",
+           "accuracy_cm", "completeness_cm", "chamfer_cm", "fscore_5mm", "fscore_1cm"]
 
 
 def aggregate(profile: str, results: Path) -> pd.DataFrame:
@@ -49,7 +52,7 @@ def aggregate(profile: str, results: Path) -> pd.DataFrame:
         metrics = io.read_json(metrics_file)
         rows.append({"experiment": run.experiment, "object": run.object, "scene": run.scene, "poses": run.poses,
                      "masks": run.masks, "eval_split": run.split, "n_views": run.n_views, "depth": run.depth,
-                     "extrinsics": run.extrinsics, "seed": run.seed, **dict(run.axes),
+                     "extrinsics": run.extrinsics, "seed": run.seed, "robust": run.robust, **dict(run.axes),
                      **{key: metrics.get(key) for key in METRICS}, "run_dir": run.run_dir})
     return pd.DataFrame(rows)
 
@@ -68,16 +71,50 @@ def table2(frame: pd.DataFrame) -> tuple[str, str]:
     md = [header, "|---|---|---|---|---|---|---|---|"]
     tex = [r"\begin{tabular}{lllrrrr}", r"\toprule",
            r"Masks & Depth & Poses & MAE ours & IoU ours & MAE paper & IoU paper \\", r"\midrule"]
+    robust = rows.robust.astype(bool) if "robust" in rows else pd.Series(False, index=rows.index)
     for (masks, depth, poses), paper in PAPER_TABLE2.items():
-        group = rows[(rows.masks_kind == masks) & (rows.depth == depth) & (rows.poses_kind == poses)]
-        mae, iou = mean_std(group.depth_mae_cm), mean_std(group.iou * 100)
-        paper_mae, paper_iou = f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}"
-        md.append(f"| {NAMES[masks]} | {depth} | {NAMES[poses]} | {mae} | {iou} | {paper_mae} | {paper_iou} | {len(group)} |")
-        tex.append(f"{NAMES[masks]} & {depth} & {NAMES[poses]} & {mae} & {iou} & {paper_mae} & {paper_iou} \\\\".replace("±", r"$\pm$"))
+        for mode in (False, True):
+            group = rows[(rows.masks_kind == masks) & (rows.depth == depth) & (rows.poses_kind == poses) & (robust == mode)]
+            if mode and group.empty:
+                continue  # ours beyond the paper: a row only where the profile ran it
+            mae, iou = mean_std(group.depth_mae_cm), mean_std(group.iou * 100)
+            paper_mae, paper_iou = (f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}") if not mode else ("", "")
+            name = NAMES[masks] + (", ours: mask-robust" if mode else "")
+            md.append(f"| {name} | {depth} | {NAMES[poses]} | {mae} | {iou} | {paper_mae} | {paper_iou} | {len(group)} |")
+            tex.append(f"{name} & {depth} & {NAMES[poses]} & {mae} & {iou} & {paper_mae} & {paper_iou} \\\\".replace("±", r"$\pm$"))
     tex += [r"\bottomrule", r"\end{tabular}"]
     note = ("\nOurs: mean ± standard deviation over the objects of each configuration (n/a: not in this profile). "
             "Paper: Abou-Chakra et al. 2022, Table II.\n")
     return "\n".join(md) + "\n" + note, "\n".join(tex) + "\n"
+
+
+SURFACE = ["chamfer_cm", "accuracy_cm", "completeness_cm", "fscore_5mm", "fscore_1cm"]
+EXPERIMENT_AXES = {"baseline": ["n_views", "depth", "radius"], "instance_noise": ["target_iou", "depth"],
+                   "pose_noise": ["sigma_t_cm", "sigma_r_deg", "extrinsics"], "constrained": ["masks_kind", "poses_kind", "depth", "robust"],
+                   "mask_robust": ["target_iou", "depth", "robust"]}
+
+
+def surface_table(frame: pd.DataFrame) -> str:
+    """Ours: every experiment's surface metrics beside its image metrics, mean over the objects
+    at each setting of its main axes."""
+    lines = ["# Surface metrics beside the image metrics", "",
+             "Mean over the objects of each setting. Surface metrics of `mesh.ply` against the true mesh "
+             "(`objnerf/surface.py`): accuracy (reconstruction to truth), completeness (observed truth to "
+             "reconstruction), chamfer (their mean), F-score at 5 mm and 1 cm.", ""]
+    for experiment, axes in EXPERIMENT_AXES.items():
+        rows = frame[frame.experiment == experiment]
+        axes = [a for a in axes if a in rows]
+        if rows.empty or not axes:
+            continue
+        columns = ["depth_mae_cm", "iou", *SURFACE]
+        present = [c for c in columns if c in rows]
+        table = rows.groupby(axes, dropna=False)[present].mean().reset_index()
+        lines += [f"## {experiment}", "", "| " + " | ".join(axes + present) + " |", "|" + "---|" * (len(axes) + len(present))]
+        for _, row in table.iterrows():
+            cells = [str(row[a]) for a in axes] + [f"{row[c]:.3f}" if pd.notna(row[c]) else "n/a" for c in present]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
 
 
 def _figure(frame: pd.DataFrame, x: str, hue: str, style: str | None, path: Path, title: str, facet: str | None = None) -> None:
@@ -186,6 +223,12 @@ def figures(profile: str, results: Path) -> None:
         noisy = frame[frame.experiment == "instance_noise"].assign(depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
         _figure(noisy, "target_iou", "depth_loss", "n_views", staging.path / "instance_noise.png", "Instance-mask noise (paper Fig. 8)")
         pose_figure(frame, staging.path / "pose_noise.png")
+        robust = frame[frame.experiment == "mask_robust"].assign(
+            mode=lambda d: d.robust.map({True: "mask-robust (ours)", False: "paper"}),
+            depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
+        _figure(robust, "target_iou", "mode", "depth_loss", staging.path / "mask_robust.png",
+                "Mask-robust training (ours) on noisy masks")
+        (staging.path / "surface.md").write_text(surface_table(frame))
         qualitative(frame, results, staging.path / "qualitative.png")
 
 

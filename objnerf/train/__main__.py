@@ -31,7 +31,7 @@ from tqdm import tqdm
 from objnerf import io, provenance
 from objnerf.cli import flatten, plain, stage_main
 from objnerf.errors import ConfigError
-from objnerf.train.evaluate import evaluate_run
+from objnerf.train.evaluate import evaluate_run, evaluate_surface
 from objnerf.train.field import KERNELS
 from objnerf.train.trainer import Trainer, fingerprint, prepare, save_checkpoint
 
@@ -59,6 +59,18 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError("train.samples_per_step", f"must be null (a fixed rays_per_step) or at least 1, got {t.samples_per_step}")
     if t.positive_fraction is not None and not 0 < t.positive_fraction < 1:
         raise ConfigError("train.positive_fraction", f"must be null (a uniform draw) or in (0, 1), got {t.positive_fraction}")
+    robust = t.robust
+    if robust.method not in ("agreement", "trimmed"):
+        raise ConfigError("train.robust.method", f"must be agreement or trimmed, got {robust.method!r}")
+    if not 0 <= robust.warmup_fraction < 1:
+        raise ConfigError("train.robust.warmup_fraction", f"must be in [0, 1), got {robust.warmup_fraction}")
+    if not 0 <= robust.empty_opacity < robust.solid_opacity <= 1:
+        raise ConfigError("train.robust.empty_opacity", f"need 0 <= empty_opacity < solid_opacity <= 1, got {robust.empty_opacity}, {robust.solid_opacity}")
+    if not 0 < robust.inlier_quantile <= 1:
+        raise ConfigError("train.robust.inlier_quantile", f"must be in (0, 1], got {robust.inlier_quantile}")
+    m = cfg.eval.mesh
+    if m.resolution < 2 or m.samples < 1 or not 0 < m.level_opacity < 1 or m.visibility_tolerance_m <= 0:
+        raise ConfigError("eval.mesh", "need resolution >= 2, samples >= 1, 0 < level_opacity < 1, visibility_tolerance_m > 0")
     if t.rays_per_step > t.max_rays_per_step:
         raise ConfigError("train.rays_per_step", f"{t.rays_per_step} is above train.max_rays_per_step ({t.max_rays_per_step})")
     if t.n_views is not None and t.n_views < 1:
@@ -117,6 +129,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
     bar.close()
     with io.StagedDir(out_dir, marker="metrics.json") as staging:
         metrics = evaluate_run(cfg, trainer, staging.path)
+        metrics.update(evaluate_surface(cfg, trainer, staging.path))
         metrics = {
             "object": setup.target.name, **metrics, "n_eval_views": len(setup.eval_frames), "eval_split": cfg.eval.split,
             "train_seconds": trainer.train_seconds, "steps": trainer.step_index,

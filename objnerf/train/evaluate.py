@@ -198,3 +198,37 @@ def evaluate_run(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
             result[f"pose_rot_err_deg_{when}{suffix}"] = errors["rot_err_deg_mean"]
             result[f"pose_trans_err_cm_{when}{suffix}"] = errors["trans_err_cm_mean"]
     return result
+
+
+FSCORE_THRESHOLDS_M = {"fscore_5mm": 0.005, "fscore_1cm": 0.01}  # CONTRACT.md's metric names
+
+
+def evaluate_surface(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
+    """Extract the field's surface into ``staging/mesh.ply`` (``objnerf/train/extract.py``) and,
+    where the dataset has the object's true mesh, score it (``objnerf/surface.py``): against the
+    part of the true surface that some training view sees, by the true poses, masks and depth."""
+    from objnerf.mesh import read_ply, write_ply
+    from objnerf.surface import observed, surface_metrics
+    from objnerf.train.extract import density_level, extract_mesh
+
+    settings, setup = cfg.eval.mesh, trainer.setup
+    mesh = extract_mesh(trainer.field, trainer.grid, settings.resolution, density_level(settings.level_opacity, setup.step))
+    write_ply(staging / "mesh.ply", mesh)
+    result: dict = {"mesh_vertices": len(mesh.vertices), "mesh_faces": len(mesh.faces)}
+    if setup.target.mesh_path is None:
+        return result
+    views = []
+    for frame in setup.train_frames:
+        if frame.depth_path is None:
+            break
+        mask = io.read_instances(frame.gt_instance_path) == setup.target.id
+        views.append((frame.gt_transform_matrix, mask, io.read_depth(frame.depth_path) * setup.dataset.depth_unit_scale_factor))
+    if len(views) < len(setup.train_frames):  # no depth to tell what is seen: the whole truth counts
+        def seen(points):
+            return np.ones(len(points), dtype=bool)
+    else:
+        def seen(points):
+            return observed(points, views, setup.dataset.intrinsics, settings.visibility_tolerance_m)
+    result.update(surface_metrics(mesh, read_ply(setup.target.mesh_path), seen, settings.samples, cfg.seed,
+                                  FSCORE_THRESHOLDS_M))
+    return result

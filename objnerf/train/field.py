@@ -99,6 +99,20 @@ class ObjectField(nn.Module):
         self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype)
         self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype)
 
+    def use_kernels(self, fused: bool, mlp_dtype: torch.dtype | None = None) -> None:
+        """Switch a field built with the fused kernels between them (``fused``; MLPs in
+        ``mlp_dtype``, default the fastest here) and the plain float32 reference, keeping its
+        parameters: the bench times both on one trained field."""
+        if fused and not hasattr(self.encoding, "enabled"):
+            raise ValueError("this field was built without the fused kernels")
+        self.fused = fused
+        if hasattr(self.encoding, "enabled"):
+            self.encoding.enabled = fused
+        if mlp_dtype is None:
+            mlp_dtype = torch.bfloat16 if fused and fast_bfloat16_here() else torch.float32
+        for network in (self.density_net, self.colour_net):
+            network.compute_dtype = mlp_dtype if fused else torch.float32
+
     @property
     def mlp_dtype(self) -> torch.dtype:
         """The dtype the MLPs compute in where the field now lives (bfloat16 runs on the CPU only)."""
@@ -137,7 +151,7 @@ class ObjectField(nn.Module):
         sigma, features = self.geometry(positions, reuse)
         view = spherical_harmonics_deg3(directions)
         if ray_indices is not None:
-            view = view[ray_indices]
+            view = view.index_select(0, ray_indices)
         rgb = torch.sigmoid(self.colour_net(features, view))
         return sigma, rgb
 
@@ -151,7 +165,10 @@ class DensityPass:
     density_net: MLPActivations | None
 
     def subset(self, keep: torch.Tensor) -> "DensityPass":
-        if bool(keep.all()):  # early in training nothing is dropped: skip the copies
-            return self
-        return DensityPass(Precomputed(self.encoding.features[keep]),
+        """The rows ``keep`` selects (a mask over the rows, or their indices)."""
+        if keep.dtype == torch.bool:
+            if bool(keep.all()):  # early in training nothing is dropped: skip the copies
+                return self
+            keep = keep.nonzero(as_tuple=True)[0]
+        return DensityPass(Precomputed(self.encoding.features.index_select(0, keep)),
                            self.density_net.subset(keep) if self.density_net is not None else None)

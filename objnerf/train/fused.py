@@ -122,10 +122,11 @@ class HashGridFused(HashGridReference):
     def __init__(self, config: HashGridConfig):
         super().__init__(config)
         self.dense = [config.level_is_dense(r) for r in self.resolutions]
+        self.enabled = True  # False: compute with the reference (the bench compares both on one field)
 
     def forward(self, points: torch.Tensor, precomputed: Precomputed | None = None) -> torch.Tensor:
         """``precomputed``: this encoding's output at ``points``, made earlier without grad."""
-        if points.device.type != "cpu" or points.dtype != torch.float32 or self.tables.dtype != torch.float32:
+        if not self.enabled or points.device.type != "cpu" or points.dtype != torch.float32 or self.tables.dtype != torch.float32:
             return super().forward(points)
         if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
             raise ValueError("precomputed features do not match the points")

@@ -9,7 +9,9 @@ sums as means over the rays drawn.
 - :func:`depth_error`: ``|D_hat(r) - d_gt(r)|`` on those rays (``L_depth``);
 - :func:`surface_colour_error` (ours): the colour where the ray ends against the pixel colour,
   on positive rays, without the background and without pushing the opacity;
-- :func:`total_loss`: their weighted sum over a batch, as the trainer takes it.
+- :func:`total_loss`: their weighted sum over a batch, as the trainer takes it;
+- :func:`robust_ray_weights` (ours, ``train.robust_masks``): which rays the loss ignores
+  because their mask label is probably wrong.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def surface_colour_error(surface_colour: torch.Tensor, target: torch.Tensor, pos
 
 def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Tensor, background: torch.Tensor,
                true_distance: torch.Tensor | None, weights, batch_size: int,
-               ray_weights: torch.Tensor | None = None) -> torch.Tensor:
+               ray_weights: torch.Tensor | None = None, robust=None) -> torch.Tensor:
     """``(sum_R ||e_rgb|| + w_depth sum_{R_d} |e_depth| + w_surf sum_{R_p} ||e_surf||) / batch_size``.
 
     ``out``: the rendered batch; ``positive``: which rays are positive (the rest negative);
@@ -92,7 +94,9 @@ def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Te
     (``depth_weight``, ``depth_max_transmittance``, ``surface_colour_weight``).
     ``batch_size``: the rays drawn, including any that missed the box. ``ray_weights`` (R):
     importance weights of a stratified draw (:func:`stratified_ray_weights`), every term of a
-    ray multiplied by its weight; None for a uniform draw (all 1).
+    ray multiplied by its weight; None for a uniform draw (all 1). ``robust``: the
+    ``train.robust`` settings while the mask-robust mode is on (:func:`robust_ray_weights`),
+    else None.
     """
     target = torch.where(positive[:, None], pixel_colour, background)
     per_ray = photometric_error(out.colour, target)
@@ -103,7 +107,46 @@ def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Te
         per_ray = per_ray + weights.depth_weight * depth_error(out.depth, true_distance, supervised)
     if ray_weights is not None:
         per_ray = per_ray * ray_weights
+    if robust is not None:
+        per_ray = per_ray * robust_ray_weights(out.opacity, positive, per_ray, robust)
     return per_ray.sum() / batch_size
+
+
+def robust_ray_weights(opacity: torch.Tensor, positive: torch.Tensor, per_ray_loss: torch.Tensor, settings) -> torch.Tensor:
+    """Ours: 1 for the rays the loss keeps, 0 for those whose mask label is probably wrong
+    (R; not differentiable). A 2D segmenter's errors differ from view to view, while the field
+    is fitted to every view at once, so where most views agree it holds the truth and a label
+    that contradicts it stands alone. ``settings.method``:
+
+    - ``agreement``: ignore a positive ray the field renders nearly empty (opacity below
+      ``empty_opacity``, 0.1) and a negative one it renders solid enough (above
+      ``solid_opacity``, 0.3: README, "Mask-robust training", has the measurements).
+      The ray is not given the other label: that would let one view's error and the field's
+      guess together carve the object; ignored, it simply stops voting (vMAP's "unknown").
+    - ``trimmed``: keep the ``inlier_quantile`` of the batch with the smallest loss (RobustNeRF's
+      trimmed loss, per ray).
+
+    >>> from types import SimpleNamespace as S
+    >>> rule = S(method="agreement", empty_opacity=0.1, solid_opacity=0.9)
+    >>> robust_ray_weights(torch.tensor([0.02, 0.5, 0.97, 0.5]), torch.tensor([True, True, False, False]),
+    ...                    torch.zeros(4), rule).tolist()  # a positive ray rendered empty, a negative one solid
+    [0.0, 1.0, 0.0, 1.0]
+    >>> robust_ray_weights(torch.zeros(4), torch.ones(4, dtype=torch.bool), torch.tensor([0.1, 3.0, 0.2, 0.3]),
+    ...                    S(method="trimmed", inlier_quantile=0.75)).tolist()
+    [1.0, 0.0, 1.0, 1.0]
+    """
+    if settings.method == "agreement":
+        opacity = opacity.detach()
+        disputed = torch.where(positive, opacity < settings.empty_opacity, opacity > settings.solid_opacity)
+        return (~disputed).to(per_ray_loss.dtype)
+    if settings.method == "trimmed":
+        loss = per_ray_loss.detach()
+        if len(loss) == 0:
+            return torch.ones_like(loss)
+        kept = max(1, int(round(settings.inlier_quantile * len(loss))))
+        limit = torch.kthvalue(loss, kept).values
+        return (loss <= limit).to(loss.dtype)
+    raise ValueError(f"unknown robust method {settings.method!r}; allowed: agreement, trimmed")
 
 
 def stratified_ray_weights(positive: torch.Tensor, positive_share: float, positive_fraction: float) -> torch.Tensor:

@@ -75,6 +75,15 @@ def _zero_padded(parts: list[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
     return out
 
 
+def _padded_rows_of(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``x[rows]`` with zero rows appended up to :func:`padded_rows` (one ``index_select``,
+    several times faster here than indexing with a mask)."""
+    out = x.new_empty((padded_rows(len(rows)), x.shape[1]))
+    torch.index_select(x, 0, rows, out=out[:len(rows)])
+    out[len(rows):] = 0
+    return out
+
+
 @dataclass
 class MLPActivations:
     """A forward pass kept for reuse: each layer's input ``h_0 .. h_{L-1}`` (compute dtype, zero
@@ -84,9 +93,9 @@ class MLPActivations:
     output: torch.Tensor
 
     def subset(self, keep: torch.Tensor) -> "MLPActivations":
-        """The rows where ``keep`` (a mask over the ``n`` rows) is true."""
-        n = len(self.output)
-        return MLPActivations([_zero_padded([h[:n][keep]], h.dtype) for h in self.hidden], self.output[keep])
+        """The rows ``keep`` selects (a mask over the ``n`` rows, or their indices)."""
+        rows = keep.nonzero(as_tuple=True)[0] if keep.dtype == torch.bool else keep
+        return MLPActivations([_padded_rows_of(h, rows) for h in self.hidden], self.output.index_select(0, rows))
 
 
 def forward_activations(inputs: list[torch.Tensor], weights: list[torch.Tensor],

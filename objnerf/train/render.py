@@ -42,11 +42,20 @@ class RaySamples:
         return 0.5 * (self.t_starts + self.t_ends)
 
     def subset(self, keep: torch.Tensor) -> "RaySamples":
-        return RaySamples(self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep], self.n_rays)
+        """The samples ``keep`` selects (a mask, or indices)."""
+        rows = as_rows(keep)
+        return RaySamples(self.ray_indices.index_select(0, rows), self.t_starts.index_select(0, rows),
+                          self.t_ends.index_select(0, rows), self.n_rays)
 
     def positions(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """S x 3 sample midpoints (differentiable in the rays, for pose optimisation)."""
-        return origins[self.ray_indices] + self.t_mid[:, None] * directions[self.ray_indices]
+        return origins.index_select(0, self.ray_indices) + self.t_mid[:, None] * directions.index_select(0, self.ray_indices)
+
+
+def as_rows(keep: torch.Tensor) -> torch.Tensor:
+    """Row indices from a mask or from indices: ``index_select`` with them is 3 to 4 times
+    faster here than indexing with a mask (and its backward is an ``index_add``)."""
+    return keep.nonzero(as_tuple=True)[0] if keep.dtype == torch.bool else keep
 
 
 def sum_by_ray(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
@@ -73,8 +82,8 @@ def exclusive_sum_by_ray(values: torch.Tensor, ray_indices: torch.Tensor, n_rays
     # subtract, for each sample, the running total at the first sample of its ray
     first = torch.searchsorted(ray_indices, torch.arange(n_rays, device=ray_indices.device))
     first = first.clamp(max=max(len(values) - 1, 0))
-    start_total = exclusive[first] if len(values) else exclusive.new_zeros(n_rays)
-    return (exclusive - start_total[ray_indices]).to(values.dtype)
+    start_total = exclusive.index_select(0, first) if len(values) else exclusive.new_zeros(n_rays)
+    return (exclusive - start_total.index_select(0, ray_indices)).to(values.dtype)
 
 
 def compositing_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
@@ -192,7 +201,9 @@ def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tens
     sigmas, density_pass = field.density_pass(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
     transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
-    keep = transmittance_before > min_transmittance
+    keep = (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
+    if len(keep) == len(optical):  # early in training nothing is dropped: skip the copies
+        return samples, density_pass
     return samples.subset(keep), density_pass.subset(keep)
 
 
@@ -228,7 +239,7 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
     colour = sum_by_ray(weights[:, None] * colours, ray_indices, n_rays) + final[:, None] * background
     opacity = sum_by_ray(weights, ray_indices, n_rays)
-    fixed = weights.detach() / opacity.detach().clamp(min=1e-6)[ray_indices]
+    fixed = weights.detach() / opacity.detach().clamp(min=1e-6).index_select(0, ray_indices)
     surface_colour = sum_by_ray(fixed[:, None] * colours, ray_indices, n_rays)
     return RenderedRays(colour=colour, surface_colour=surface_colour, opacity=opacity,
                         depth=sum_by_ray(weights * samples.t_mid, ray_indices, n_rays),

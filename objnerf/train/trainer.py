@@ -94,6 +94,12 @@ def fingerprint(cfg: DictConfig, compute: dict) -> str:
 class Trainer:
     def __init__(self, cfg: DictConfig, setup: Setup, device: torch.device):
         reuse_freed_memory()
+        if device.type == "cpu":
+            # Adam's moments of table entries that no ray touches decay geometrically into
+            # subnormal floats, which x86 computes about a hundred times slower: after 2000 steps
+            # the optimiser step took 32 ms instead of 10 (a third of the step). Flushing them to
+            # zero changes nothing that matters (they are below 1.2e-38).
+            torch.set_flush_denormal(True)
         self.cfg, self.setup, self.device = cfg, setup, device
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
@@ -164,12 +170,19 @@ class Trainer:
         background = torch.rand(n_rays, 3, generator=self.generator).to(self.device)
         jitter = torch.rand(n_rays, generator=self.generator).to(self.device)
         rays = hits.nonzero(as_tuple=True)[0]
-        out = render_rays(self.field, origins[rays], directions[rays], t_near[rays], t_far[rays], self.grid,
-                          self.setup.step, self.setup.max_samples, background[rays], jitter[rays],
+        hit = pick.index_select(0, rays)  # index_select: several times faster here than indexing
+
+        def of_hits(values: torch.Tensor) -> torch.Tensor:
+            return values.index_select(0, rays)
+
+        out = render_rays(self.field, of_hits(origins), of_hits(directions), of_hits(t_near), of_hits(t_far), self.grid,
+                          self.setup.step, self.setup.max_samples, of_hits(background), of_hits(jitter),
                           early_stop_transmittance=cfg.early_stop_transmittance)
-        loss = losses.total_loss(out, self.pool.positive[pick][rays], self.pool.rgb[pick][rays], background[rays],
-                                 self.pool.depth_z[pick][rays] / cos_theta[rays] if cfg.depth else None, cfg,
-                                 batch_size=n_rays, ray_weights=None if ray_weights is None else ray_weights[rays])
+        depth = self.pool.depth_z.index_select(0, hit) / of_hits(cos_theta) if cfg.depth else None
+        loss = losses.total_loss(out, self.pool.positive.index_select(0, hit), self.pool.rgb.index_select(0, hit),
+                                 of_hits(background), depth, cfg, batch_size=n_rays,
+                                 ray_weights=None if ray_weights is None else of_hits(ray_weights),
+                                 robust=cfg.robust if self.robust_now() else None)
         self.set_learning_rates()
         self.field_optimizer.zero_grad(set_to_none=True)
         self.pose_optimizer.zero_grad(set_to_none=True)
@@ -181,6 +194,12 @@ class Trainer:
         if cfg.samples_per_step is not None:
             self.rays_per_step = next_ray_count(n_rays, cfg.samples_per_step, out.n_samples, cfg.max_rays_per_step)
         return loss.item(), out.n_samples
+
+    def robust_now(self) -> bool:
+        """Whether this step's loss ignores disputed rays (``train.robust_masks``, after its
+        warm-up)."""
+        cfg = self.cfg.train
+        return cfg.robust_masks and self.step_index >= cfg.robust.warmup_fraction * cfg.steps
 
     def draw_rays(self, n_rays: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Pool indices of one batch, and their importance weights: a uniform draw from the

@@ -26,6 +26,8 @@ rule report:
         baseline=report(RESULTS / "report" / "baseline.png", caption="../../workflow/report/baseline.rst", category="Figures"),
         instance_noise=report(RESULTS / "report" / "instance_noise.png", category="Figures"),
         pose_noise=report(RESULTS / "report" / "pose_noise.png", category="Figures"),
+        mask_robust=report(RESULTS / "report" / "mask_robust.png", category="Figures"),
+        surface=RESULTS / "report" / "surface.md",
         qualitative=report(RESULTS / "report" / "qualitative.png", category="Figures"),
     log:
         RESULTS / "logs" / "report.log",

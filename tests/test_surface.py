@@ -1,0 +1,140 @@
+"""Surface metrics and mesh extraction against closed forms and brute force."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from objnerf.dataset import Intrinsics
+from objnerf.geometry import look_at
+from objnerf.mesh import TriMesh, point_triangle_distance
+from objnerf.surface import distance_to_mesh, fscore, observed, sample_surface, surface_metrics
+from objnerf.train.extract import density_level, extract_mesh
+
+THRESHOLDS = {"fscore_5mm": 0.005, "fscore_1cm": 0.01}
+
+
+def sphere(radius: float, centre=(0.0, 0.0, 0.0), subdivisions: int = 4) -> TriMesh:
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return TriMesh(np.asarray(mesh.vertices) + np.asarray(centre), np.asarray(mesh.faces, dtype=np.int64))
+
+
+def box(size: float) -> TriMesh:
+    mesh = trimesh.creation.box(extents=(size, size, size))
+    return TriMesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64))
+
+
+def everything(points):
+    return np.ones(len(points), dtype=bool)
+
+
+def test_distance_to_mesh_is_the_brute_force_distance():
+    """Points near and far from a fine sphere and a coarse box (large triangles, so that the
+    nearest centroids are often not the nearest triangles): the same as every triangle tried."""
+    rng = np.random.default_rng(0)
+    for mesh in (sphere(0.05, subdivisions=3), box(0.1)):
+        points = np.concatenate([sample_surface(mesh, 300, 1) + rng.normal(0, 0.003, (300, 3)),
+                                 rng.uniform(-0.3, 0.3, (200, 3))])
+        np.testing.assert_allclose(distance_to_mesh(points, mesh), point_triangle_distance(points, mesh.triangles()),
+                                   rtol=0, atol=1e-12)
+
+
+def test_a_surface_against_itself_scores_zero():
+    cup_like = sphere(0.04)
+    metrics = surface_metrics(cup_like, cup_like, everything, 20000, 0, THRESHOLDS)
+    assert metrics["accuracy_cm"] < 1e-10 and metrics["completeness_cm"] < 1e-10 and metrics["chamfer_cm"] < 1e-10
+    assert metrics["fscore_5mm"] == metrics["fscore_1cm"] == 1.0
+
+
+def test_concentric_spheres_are_their_radii_apart():
+    """Radius 5 cm against 6 cm: 1 cm both ways (up to the icosphere's flat faces, whose
+    distance to the sphere is below 0.01 cm at this subdivision); no point within 5 mm."""
+    inner, outer = sphere(0.05, subdivisions=5), sphere(0.06, subdivisions=5)
+    metrics = surface_metrics(outer, inner, everything, 20000, 0, THRESHOLDS)
+    assert metrics["accuracy_cm"] == pytest.approx(1.0, abs=0.01)
+    assert metrics["completeness_cm"] == pytest.approx(1.0, abs=0.01)
+    assert metrics["fscore_5mm"] == 0.0
+
+
+def test_a_moved_box_against_brute_force():
+    """A 10 cm box moved 3 mm along x: the metrics from exact distances computed over every
+    triangle; along the moved faces the distance is exactly 3 mm."""
+    truth = box(0.1)
+    moved = truth.transformed(translation=(0.003, 0.0, 0.0))
+    metrics = surface_metrics(moved, truth, everything, 4000, 7, THRESHOLDS)
+    recon_points, truth_points = sample_surface(moved, 4000, 7), sample_surface(truth, 4000, 8)
+    to_truth = point_triangle_distance(recon_points, truth.triangles())
+    to_recon = point_triangle_distance(truth_points, moved.triangles())
+    assert metrics["accuracy_cm"] == pytest.approx(100 * to_truth.mean(), rel=1e-9)
+    assert metrics["completeness_cm"] == pytest.approx(100 * to_recon.mean(), rel=1e-9)
+    on_moved_face = recon_points[:, 0] > 0.05 + 0.003 - 1e-9
+    np.testing.assert_allclose(to_truth[on_moved_face], 0.003, atol=1e-12)
+    expected = fscore((to_truth < 0.005).mean(), (to_recon < 0.005).mean())
+    assert metrics["fscore_5mm"] == pytest.approx(expected) and metrics["fscore_5mm"] == 1.0  # all within 3 mm
+
+
+def test_fscore():
+    assert fscore(1.0, 1.0) == 1.0 and fscore(0.0, 0.0) == 0.0
+    assert fscore(0.5, 1.0) == pytest.approx(2 / 3)
+
+
+def test_observed_keeps_what_a_view_sees():
+    """A camera 0.5 m above a sphere looking down: its upper cap is seen where the depth map
+    (the sphere's own, ray-cast) agrees; its lower half never is; a mask over the left half of
+    the image hides the points that project there."""
+    ball = sphere(0.05, subdivisions=4)
+    # 1.1 mm pixels at the sphere: the depth across a pixel of its cap varies less than the tolerance
+    intr = Intrinsics(fl_x=400.0, fl_y=400.0, cx=160.0, cy=120.0, w=320, h=240)
+    c2w = look_at(np.array([0.0, 0.0, 0.5]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+    v, u = np.mgrid[0:240, 0:320]
+    # z-depth of the sphere along each pixel ray, in closed form (0 where it misses)
+    dirs = np.stack([(u + 0.5 - 160) / 400, -(v + 0.5 - 120) / 400, -np.ones_like(u, dtype=float)], -1) @ c2w[:3, :3].T
+    origin = c2w[:3, 3]
+    a, b, c = (dirs**2).sum(-1), 2 * (dirs * origin).sum(-1), (origin**2).sum() - 0.05**2
+    disc = b * b - 4 * a * c
+    hit = disc > 0
+    depth = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)  # z-depth: the camera z of the hit is -t
+    points = sample_surface(ball, 5000, 3)
+    seen = observed(points, [(c2w, hit, depth)], intr, 0.003)
+    assert not seen[points[:, 2] < -0.005].any()
+    assert seen[points[:, 2] > 0.03].mean() > 0.99
+    left = hit & (u < 160)
+    seen_left = observed(points, [(c2w, left, depth)], intr, 0.003)
+    assert not seen_left[points[:, 0] > 0.002].any() and seen_left[(points[:, 0] < -0.005) & (points[:, 2] > 0.03)].all()
+
+
+class AnalyticBall:
+    """A field with a closed-form density (a ball of radius 3 cm, its edge 1 mm soft) and the
+    two things extraction asks of a field: its box and its density."""
+
+    def __init__(self):
+        self.aabb = torch.tensor([[-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]])
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        return 1e4 * torch.sigmoid((0.03 - positions.norm(dim=-1)) / 0.001)
+
+
+class EveryCellOccupied:
+    def is_occupied(self, positions: torch.Tensor) -> torch.Tensor:
+        return torch.ones(len(positions), dtype=torch.bool)
+
+
+def test_extracted_surface_of_a_closed_form_ball():
+    """The level set at half the peak density is the sphere of radius 3 cm: within a small
+    fraction of a cell (100 cells over 10 cm: 1 mm)."""
+    mesh = extract_mesh(AnalyticBall(), EveryCellOccupied(), 100, 5e3)
+    radii = np.linalg.norm(mesh.vertices, axis=1)
+    assert np.abs(radii - 0.03).max() < 1e-4
+    metrics = surface_metrics(mesh, sphere(0.03, subdivisions=5), everything, 20000, 0, THRESHOLDS)
+    assert metrics["chamfer_cm"] < 0.01
+    assert len(extract_mesh(AnalyticBall(), EveryCellOccupied(), 20, 2e4).faces) == 0  # never that dense: no surface
+
+
+def test_density_level_is_the_opacity_of_one_step():
+    step = 0.002
+    sigma = density_level(0.5, step)
+    assert 1 - math.exp(-sigma * step) == pytest.approx(0.5)

@@ -1,0 +1,60 @@
+"""How ``eval.mesh.level_opacity`` and ``eval.mesh.resolution`` were chosen (README, "Meshes").
+
+``python tools/mesh_level_sweep.py OBJECT DATASET OUT.json``: trains OBJECT on DATASET with the
+default config (the paper's 2000 steps of 4096 rays), then extracts its surface at every level
+and resolution below and scores each against the true mesh, as every run's evaluation does.
+Prints one JSON line per setting and writes them all to OUT.json.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from objnerf import io
+from objnerf.cli import compose
+from objnerf.mesh import read_ply
+from objnerf.surface import observed, surface_metrics
+from objnerf.train.evaluate import FSCORE_THRESHOLDS_M
+from objnerf.train.extract import density_level, extract_mesh
+from objnerf.train.trainer import Trainer, prepare
+
+RESOLUTIONS = (128, 256, 384)
+LEVELS = (0.05, 0.2, 0.5, 0.8, 0.95)
+
+
+def main(obj: str, data: str, out: str) -> None:
+    cfg = compose("train", [f"data={data}", f"object={obj}", "out_dir=/nonexistent"])
+    setup = prepare(cfg)
+    trainer = Trainer(cfg, setup, torch.device("cpu"))
+    for _ in range(cfg.train.steps):
+        trainer.train_step()
+    views = [(f.gt_transform_matrix, io.read_instances(f.gt_instance_path) == setup.target.id, io.read_depth(f.depth_path))
+             for f in setup.train_frames]
+    truth = read_ply(setup.target.mesh_path)
+    settings = cfg.eval.mesh
+
+    def seen(points):
+        return observed(points, views, setup.dataset.intrinsics, settings.visibility_tolerance_m)
+
+    rows = []
+    for resolution in RESOLUTIONS:
+        for level in LEVELS:
+            start = time.perf_counter()
+            mesh = extract_mesh(trainer.field, trainer.grid, resolution, density_level(level, setup.step))
+            row = {"object": obj, "resolution": resolution, "level_opacity": level, "faces": len(mesh.faces),
+                   "extract_s": time.perf_counter() - start,
+                   **surface_metrics(mesh, truth, seen, settings.samples, cfg.seed, FSCORE_THRESHOLDS_M)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    Path(out).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4:
+        sys.exit(__doc__)
+    main(*sys.argv[1:])
