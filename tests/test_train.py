@@ -606,4 +606,4 @@ def test_the_mask_robust_mode_ignores_the_rays_the_field_disputes(cup_close: Pat
     supervised = losses.depth_supervised(positive, seen["distance"], out.final_transmittance, cfg.train.depth_max_transmittance)
     per_ray = per_ray + cfg.train.depth_weight * losses.depth_error(out.depth, seen["distance"], supervised)
     assert loss == pytest.approx(float((per_ray * keep).sum().detach()) / 1024, rel=1e-5)
-    assert float(plain) >= loss - 1e-9
+    assert float(plain.detach()) >= loss - 1e-9
