@@ -15,11 +15,10 @@ from pathlib import Path
 
 import torch
 
-from objnerf import io
 from objnerf.cli import compose
 from objnerf.mesh import read_ply
-from objnerf.surface import observed, surface_metrics
-from objnerf.train.evaluate import FSCORE_THRESHOLDS_M
+from objnerf.surface import surface_metrics
+from objnerf.train.evaluate import FSCORE_THRESHOLDS_M, seen_by_training_views
 from objnerf.train.extract import density_level, extract_mesh
 from objnerf.train.trainer import Trainer, prepare
 
@@ -33,14 +32,9 @@ def main(obj: str, data: str, out: str) -> None:
     trainer = Trainer(cfg, setup, torch.device("cpu"))
     for _ in range(cfg.train.steps):
         trainer.train_step()
-    views = [(f.gt_transform_matrix, io.read_instances(f.gt_instance_path) == setup.target.id, io.read_depth(f.depth_path))
-             for f in setup.train_frames]
     truth = read_ply(setup.target.mesh_path)
     settings = cfg.eval.mesh
-
-    def seen(points):
-        return observed(points, views, setup.dataset.intrinsics, settings.visibility_tolerance_m)
-
+    seen = seen_by_training_views(setup, settings.visibility_tolerance_m)
     rows = []
     for resolution in RESOLUTIONS:
         for level in LEVELS:

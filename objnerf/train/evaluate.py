@@ -208,7 +208,7 @@ def evaluate_surface(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict
     where the dataset has the object's true mesh, score it (``objnerf/surface.py``): against the
     part of the true surface that some training view sees, by the true poses, masks and depth."""
     from objnerf.mesh import read_ply, write_ply
-    from objnerf.surface import observed, surface_metrics
+    from objnerf.surface import surface_metrics
     from objnerf.train.extract import density_level, extract_mesh
 
     settings, setup = cfg.eval.mesh, trainer.setup
@@ -217,18 +217,19 @@ def evaluate_surface(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict
     result: dict = {"mesh_vertices": len(mesh.vertices), "mesh_faces": len(mesh.faces)}
     if setup.target.mesh_path is None:
         return result
-    views = []
-    for frame in setup.train_frames:
-        if frame.depth_path is None:
-            break
-        mask = io.read_instances(frame.gt_instance_path) == setup.target.id
-        views.append((frame.gt_transform_matrix, mask, io.read_depth(frame.depth_path) * setup.dataset.depth_unit_scale_factor))
-    if len(views) < len(setup.train_frames):  # no depth to tell what is seen: the whole truth counts
-        def seen(points):
-            return np.ones(len(points), dtype=bool)
-    else:
-        def seen(points):
-            return observed(points, views, setup.dataset.intrinsics, settings.visibility_tolerance_m)
-    result.update(surface_metrics(mesh, read_ply(setup.target.mesh_path), seen, settings.samples, cfg.seed,
-                                  FSCORE_THRESHOLDS_M))
+    result.update(surface_metrics(mesh, read_ply(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m),
+                                  settings.samples, cfg.seed, FSCORE_THRESHOLDS_M))
     return result
+
+
+def seen_by_training_views(setup, tolerance_m: float):
+    """``points -> bool mask``: which points of the true surface some training view sees, by its
+    true pose, instance map and depth (:func:`objnerf.surface.observed`); every point where the
+    views have no depth to tell."""
+    from objnerf.surface import observed
+
+    if any(frame.depth_path is None for frame in setup.train_frames):
+        return lambda points: np.ones(len(points), dtype=bool)
+    views = [(frame.gt_transform_matrix, io.read_instances(frame.gt_instance_path) == setup.target.id,
+              io.read_depth(frame.depth_path) * setup.dataset.depth_unit_scale_factor) for frame in setup.train_frames]
+    return lambda points: observed(points, views, setup.dataset.intrinsics, tolerance_m)

@@ -21,7 +21,7 @@ from torch import nn
 from objnerf.errors import ConfigError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.fused import Precomputed
-from objnerf.train.mlp import BiasFreeMLP, MLPActivations, fast_bfloat16_here
+from objnerf.train.mlp import BiasFreeMLP, MLPActivations, as_rows, fast_bfloat16_here
 
 
 class TruncExp(torch.autograd.Function):
@@ -166,9 +166,8 @@ class DensityPass:
 
     def subset(self, keep: torch.Tensor) -> "DensityPass":
         """The rows ``keep`` selects (a mask over the rows, or their indices)."""
-        if keep.dtype == torch.bool:
-            if bool(keep.all()):  # early in training nothing is dropped: skip the copies
-                return self
-            keep = keep.nonzero(as_tuple=True)[0]
+        if keep.dtype == torch.bool and bool(keep.all()):  # early in training nothing is dropped: skip the copies
+            return self
+        keep = as_rows(keep)
         return DensityPass(Precomputed(self.encoding.features.index_select(0, keep)),
                            self.density_net.subset(keep) if self.density_net is not None else None)

@@ -75,6 +75,16 @@ def _zero_padded(parts: list[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
     return out
 
 
+def as_rows(keep: torch.Tensor) -> torch.Tensor:
+    """Row indices from a mask or from indices: ``index_select`` with them is 3 to 4 times
+    faster here than indexing with a mask (and its backward is an ``index_add``).
+
+    >>> as_rows(torch.tensor([True, False, True])).tolist()
+    [0, 2]
+    """
+    return keep.nonzero(as_tuple=True)[0] if keep.dtype == torch.bool else keep
+
+
 def _padded_rows_of(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """``x[rows]`` with zero rows appended up to :func:`padded_rows` (one ``index_select``,
     several times faster here than indexing with a mask)."""
@@ -94,7 +104,7 @@ class MLPActivations:
 
     def subset(self, keep: torch.Tensor) -> "MLPActivations":
         """The rows ``keep`` selects (a mask over the ``n`` rows, or their indices)."""
-        rows = keep.nonzero(as_tuple=True)[0] if keep.dtype == torch.bool else keep
+        rows = as_rows(keep)
         return MLPActivations([_padded_rows_of(h, rows) for h in self.hidden], self.output.index_select(0, rows))
 
 

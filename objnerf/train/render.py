@@ -24,6 +24,7 @@ from torch import nn
 
 from objnerf.train import fused
 from objnerf.train.field import DensityPass, ObjectField
+from objnerf.train.mlp import as_rows
 
 
 @dataclass
@@ -50,12 +51,6 @@ class RaySamples:
     def positions(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """S x 3 sample midpoints (differentiable in the rays, for pose optimisation)."""
         return origins.index_select(0, self.ray_indices) + self.t_mid[:, None] * directions.index_select(0, self.ray_indices)
-
-
-def as_rows(keep: torch.Tensor) -> torch.Tensor:
-    """Row indices from a mask or from indices: ``index_select`` with them is 3 to 4 times
-    faster here than indexing with a mask (and its backward is an ``index_add``)."""
-    return keep.nonzero(as_tuple=True)[0] if keep.dtype == torch.bool else keep
 
 
 def sum_by_ray(values: torch.Tensor, ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
