@@ -322,6 +322,33 @@ class ReportApp:
     results: str = MISSING
 
 
+@dataclass
+class IngestApp:
+    """``python -m objnerf.ingest``: a COLMAP or nerfstudio capture as a dataset folder."""
+
+    format: str = MISSING  # nerfstudio | colmap
+    source: str = MISSING
+    out_dir: str = MISSING
+    instances: str = MISSING  # folder of instance-id PNGs named like the images
+    depths: Optional[str] = None  # folder of depth images named like the images
+    depth_scale: Optional[float] = None  # depth-file value to metres
+    objects: Optional[str] = None  # JSON {"1": "ball", ...}
+    test_every: int = MISSING
+    test_list: Optional[str] = None  # text file of held-out image names, one a line
+    metric: bool = MISSING  # rescale the world to the depth maps when they disagree
+    seed: int = 0
+
+
+@dataclass
+class ExportApp:
+    """``python -m objnerf.export``: a dataset folder as a COLMAP model or nerfstudio capture."""
+
+    format: str = MISSING  # colmap | nerfstudio
+    in_dir: str = MISSING
+    out_dir: str = MISSING
+    points_per_view: int = MISSING
+
+
 GROUP_OPTIONS: dict[str, dict[str, type]] = {
     "scene": {"single": SingleScene, "diorama": DioramaScene},
     "cameras": {"hemisphere": HemisphereCameras, "constrained": ConstrainedCameras},
@@ -333,7 +360,8 @@ GROUP_OPTIONS: dict[str, dict[str, type]] = {
 }
 
 APPS: dict[str, type] = {"render": RenderApp, "poses": PosesApp, "masks": MasksApp,
-                         "train": TrainApp, "bench": BenchApp, "report": ReportApp}
+                         "train": TrainApp, "bench": BenchApp, "report": ReportApp,
+                         "ingest": IngestApp, "export": ExportApp}
 
 
 def register() -> None:

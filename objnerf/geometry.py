@@ -38,6 +38,21 @@ def rigid_transform_problem(matrix: np.ndarray, tol: float = 1e-4) -> str | None
     return None
 
 
+LOOSE_BOX_GROWTH = 0.3  # the loose aabb is the tight one grown by 30 % of its size on each side
+LOOSE_BOX_MARGIN = 0.01  # ... and by at least 1 cm
+
+
+def loose_box(tight: np.ndarray) -> np.ndarray:
+    """The box training uses around an object's true extent ``tight`` (2 x 3, metres): grown on
+    each side by 30 % of its size and at least 1 cm, so that it encloses the object with room.
+
+    >>> loose_box(np.array([[0.0, 0.0, 0.0], [0.1, 0.2, 1.0]])).round(2).tolist()
+    [[-0.03, -0.06, -0.3], [0.13, 0.26, 1.3]]
+    """
+    grow = np.maximum(LOOSE_BOX_GROWTH * (tight[1] - tight[0]), LOOSE_BOX_MARGIN)
+    return np.stack([tight[0] - grow, tight[1] + grow])
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """Camera-to-world matrix of a camera at ``eye`` whose -Z axis points at ``target``.
 

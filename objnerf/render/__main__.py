@@ -26,13 +26,12 @@ from objnerf import io
 from objnerf.cli import plain, stage_main
 from objnerf.dataset import AmodalTruth, Dataset, DatasetWriter, Frame, SceneObject
 from objnerf.errors import ConfigError
+from objnerf.geometry import loose_box
 from objnerf.mesh import TriMesh, write_ply
 from objnerf.render import sensor, shapes
 from objnerf.render.cameras import RIGS, Rig, intrinsics_for
 from objnerf.render.textures import make_texture
 
-LOOSE_BOX_GROWTH = 0.3  # the loose aabb is the tight one grown by 30 % of its size on each side
-LOOSE_BOX_MARGIN = 0.01  # ... and by at least 1 cm
 CAMERA_CLEARANCE = 0.05  # metres between the cameras' sphere and the objects' bounding sphere
 
 TEXTURE_SEEDS = {"cup": 11, "laptop": 12, "book": 13, "bluebell": 14, "table": 21, "floor": 22, "walls": 23}
@@ -86,11 +85,6 @@ def check_sensor_settings(sensor_cfg) -> None:
         raise ConfigError("render.sensor.vignetting", f"must be in [0, 1] (1: the full cos^4 law), got {sensor_cfg.vignetting}")
     if not 0 <= sensor_cfg.jpeg_quality <= 100:
         raise ConfigError("render.sensor.jpeg_quality", f"must be 0 (no JPEG) to 100, got {sensor_cfg.jpeg_quality}")
-
-
-def loose_box(tight: np.ndarray) -> np.ndarray:
-    grow = np.maximum(LOOSE_BOX_GROWTH * (tight[1] - tight[0]), LOOSE_BOX_MARGIN)
-    return np.stack([tight[0] - grow, tight[1] + grow])
 
 
 def scene_centre(meshes: dict[str, TriMesh]) -> tuple[np.ndarray, float]:
