@@ -5,6 +5,7 @@ include: "workflow/rules/render.smk"
 include: "workflow/rules/corrupt.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/report.smk"
+include: "workflow/rules/user.smk"
 
 
 rule reproduce_all:

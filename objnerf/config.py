@@ -317,7 +317,7 @@ class BenchApp:
 
 @dataclass
 class ReportApp:
-    step: str = MISSING  # aggregate | figures
+    step: str = MISSING  # aggregate | figures | user
     study: str = MISSING  # the workflow profile (conf/profile/NAME.yaml) whose runs to report
     results: str = MISSING
 

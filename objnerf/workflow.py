@@ -258,3 +258,53 @@ def check_stage_configs(profile: Profile, experiments: dict[str, Experiment]) ->
         except (HydraException, OmegaConfBaseException) as err:
             message = " ".join(str(err).split()).split(" To append")[0]
             raise ValueError(f"profile {profile.name}: the {stage} stage rejects its config: {message}") from None
+
+
+# ----------------------------------------------------------------------------- a user's own scene
+
+
+@dataclass(frozen=True)
+class UserScene:
+    """``snakemake user_scene --config scene=PATH format=colmap|nerfstudio instances=DIR ...``:
+    a capture to ingest, train one NeRF per object of, and report on (``results/user/NAME/``)."""
+
+    name: str
+    source: str
+    format: str
+    instances: str
+    depths: Optional[str] = None
+    depth_scale: Optional[float] = None
+    objects: Optional[str] = None
+    train: tuple[str, ...] = ()  # extra train-stage overrides, e.g. ("train.steps=500",)
+
+    @property
+    def folder(self) -> str:
+        return f"user/{self.name}"
+
+
+def user_scene(config: dict) -> UserScene:
+    """The user's scene from the workflow config, or a ValueError saying what is missing."""
+    missing = [key for key in ("scene", "format", "instances") if not config.get(key)]
+    if missing:
+        raise ValueError(f"user_scene needs --config {' '.join(f'{k}=...' for k in missing)} "
+                         "(scene=PATH format=colmap|nerfstudio instances=DIR [depths=DIR depth_scale=0.001] [objects=FILE.json])")
+    source = Path(config["scene"]).absolute()
+    name = config.get("name") or source.name
+    if not re.fullmatch(r"[A-Za-z0-9._\-]+", name):
+        raise ValueError(f"name={name!r}: a scene name may hold letters, digits, '.', '_' and '-' only (give --config name=...)")
+    absolute = lambda key: None if not config.get(key) else str(Path(config[key]).absolute())
+    return UserScene(name=name, source=str(source), format=config["format"], instances=absolute("instances"),
+                     depths=absolute("depths"), depth_scale=config.get("depth_scale"), objects=absolute("objects"),
+                     train=tuple(config.get("train_overrides", "").split()))
+
+
+def ingest_args(scene: UserScene) -> list[str]:
+    args = [f"format={scene.format}", f"source={scene.source}", f"instances={scene.instances}"]
+    args += [f"{key}={getattr(scene, key)}" for key in ("depths", "depth_scale", "objects") if getattr(scene, key) is not None]
+    return args
+
+
+def user_train_args(scene: UserScene, has_depth: bool, threads: int = 0) -> list[str]:
+    """One object's run on the ingested scene: scored on its held-out frames, with the depth loss
+    exactly when the capture has depth; the user's overrides last, so they win."""
+    return ["eval.split=test", f"train.depth={has_depth}", f"train.threads={threads}", *scene.train]

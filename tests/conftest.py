@@ -70,6 +70,9 @@ def render_once(tmp_path_factory, name: str, *overrides: str) -> Path:
     return out
 
 
+# a field small enough to train in seconds on the tiny renders below
+SMALL_TRAIN = ["train.rays_per_step=1024", "train.field.levels=8", "train.field.log2_table_size=14",
+               "train.field.finest_resolution=256", "train.samples_per_diagonal=128", "train.occupancy_resolution=16"]
 TINY_RENDER = ["render.width=80", "render.height=60", "render.samples=1", "render.texture_size=64"]
 
 
@@ -86,3 +89,11 @@ def diorama_sequence(tmp_path_factory) -> Path:
     return render_once(tmp_path_factory, "sequence", "scene=diorama", "cameras=constrained",
                        "cameras.n_train=30", "cameras.n_test=1", "render.width=320", "render.height=240",
                        "render.samples=4")
+
+
+@pytest.fixture(scope="session")
+def cup_close(tmp_path_factory) -> Path:
+    """A few close views of the cup, small images: an object the test can overfit quickly."""
+    return render_once(tmp_path_factory, "cup", "scene.object=cup", "cameras.radius=0.22", "cameras.n_train=8",
+                       "cameras.n_test=2", "render.width=64", "render.height=48", "render.samples=2",
+                       "render.texture_size=128")

@@ -20,7 +20,7 @@ from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.rays import MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, hat, intersect_aabb, se3_exp
 from objnerf.train.render import (OccupancyGrid, compositing_weights, exclusive_sum_by_ray, march_rays,
                                    march_rays_reference, march_steps)
-from tests.conftest import REPO, render_once, run_stage
+from tests.conftest import REPO, SMALL_TRAIN, render_once, run_stage
 
 
 def test_weights_of_constant_density_slabs():
@@ -188,17 +188,6 @@ def test_hash_encoding_against_a_slow_loop():
             expected_grad[level, index] += weight * upstream[p, level * f:(level + 1) * f].numpy()
     np.testing.assert_allclose(encoding.tables.grad.numpy(), expected_grad, rtol=1e-10, atol=1e-12)
 
-
-SMALL_TRAIN = ["train.rays_per_step=1024", "train.field.levels=8", "train.field.log2_table_size=14",
-               "train.field.finest_resolution=256", "train.samples_per_diagonal=128", "train.occupancy_resolution=16"]
-
-
-@pytest.fixture(scope="session")
-def cup_close(tmp_path_factory) -> Path:
-    """A few close views of the cup, small images: an object the test can overfit quickly."""
-    return render_once(tmp_path_factory, "cup", "scene.object=cup", "cameras.radius=0.22", "cameras.n_train=8",
-                       "cameras.n_test=2", "render.width=64", "render.height=48", "render.samples=2",
-                       "render.texture_size=128")
 
 
 def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):

@@ -204,3 +204,33 @@ def test_a_stage_sweeps_with_multirun(tiny_dataset: Path, tmp_path: Path):
                              f"hydra.sweep.dir={tmp_path}/sweep"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "noise_0.01" / "transforms.json").exists() and (tmp_path / "noise_0.02" / "transforms.json").exists()
+
+
+def test_a_users_capture_end_to_end(cup_close: Path, tmp_path: Path):
+    """`snakemake user_scene` on a COLMAP capture: ingest, one run per object, the small report."""
+    capture = tmp_path / "my-capture"
+    export = subprocess.run([sys.executable, "-m", "objnerf.export", "format=colmap", f"in_dir={cup_close}",
+                             f"out_dir={capture}"], cwd=REPO, capture_output=True, text=True)
+    assert export.returncode == 0, export.stderr[-2000:]
+    results = tmp_path / "results"
+    result = snakemake("--cores", "2", "user_scene", "--config", f"scene={capture}", "format=colmap",
+                       f"instances={capture / 'instances'}", f"depths={capture / 'depth'}", "depth_scale=0.001",
+                       f"objects={capture / 'objects.json'}", f"results={results}",
+                       "train_overrides=train.steps=40 eval.mesh.resolution=32 train.rays_per_step=1024")
+    assert result.returncode == 0, result.stderr[-4000:]
+    scene = results / "user" / "my-capture"
+    with open(scene / "report" / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [row["object"] for row in rows] == ["cup"] and rows[0]["steps"] == "40"
+    assert int(rows[0]["n_eval_views"]) == len(study_test_frames(scene)) > 0
+    index = (scene / "report" / "index.md").read_text()
+    assert "world units: metres" in index and "| cup " in index
+    assert (scene / "report" / "panel.png").stat().st_size > 0 and (scene / "runs" / "cup" / "mesh.ply").exists()
+    missing = snakemake("-n", "user_scene", "--config", f"results={results}")
+    assert missing.returncode != 0 and "user_scene needs --config scene=... format=... instances=..." in missing.stdout + missing.stderr
+
+
+def study_test_frames(scene: Path) -> list:
+    from objnerf.dataset import load_dataset
+
+    return load_dataset(scene / "data").split("test")

@@ -142,7 +142,8 @@ def held_out(cfg: DictConfig, capture: Capture) -> tuple[set[str], str]:
     return {name for index, name in enumerate(names) if index % cfg.test_every == 0}, f"every {cfg.test_every}th frame from the first"
 
 
-def analysis_view(intrinsics: Intrinsics, c2w: np.ndarray, ids: np.ndarray, depth: np.ndarray | None) -> boxes.MaskedView:
+def analysis_view(intrinsics: Intrinsics, c2w: np.ndarray, ids: np.ndarray, depth: np.ndarray | None,
+                  observed: np.ndarray | None) -> boxes.MaskedView:
     """A view at most :data:`ANALYSIS_SIDE` pixels on its longer side (nearest neighbour), so that
     a capture of many large images fits in memory while its boxes and scale are found."""
     factor = min(1.0, ANALYSIS_SIDE / max(intrinsics.w, intrinsics.h))
@@ -150,7 +151,7 @@ def analysis_view(intrinsics: Intrinsics, c2w: np.ndarray, ids: np.ndarray, dept
     fx, fy = w / intrinsics.w, h / intrinsics.h
     small = Intrinsics(intrinsics.fl_x * fx, intrinsics.fl_y * fy, intrinsics.cx * fx, intrinsics.cy * fy, w, h)
     shrink = (lambda a: cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)) if factor < 1 else (lambda a: a)
-    return boxes.MaskedView(small, c2w, shrink(ids), None if depth is None else shrink(depth))
+    return boxes.MaskedView(small, c2w, shrink(ids), None if depth is None else shrink(depth), observed)
 
 
 def ingest(cfg: DictConfig) -> Path:
@@ -182,7 +183,7 @@ def ingest(cfg: DictConfig) -> Path:
             io.write_instances(writer.staged(f"instances/{frame.name}.png"), ids)
             if depth is not None:
                 io.write_depth(writer.staged(f"depth/{frame.name}.npy"), depth)
-            views.append(analysis_view(target, frame.c2w.copy(), ids, depth))
+            views.append(analysis_view(target, frame.c2w.copy(), ids, depth, frame.observed))
         has_depth = all(view.depth is not None for view in views)
 
         metres_per_unit, scale_report = 1.0, {"checked": False, "world_units": "capture (no depth to fix the scale)"}

@@ -2,9 +2,11 @@
 
 Candidate points of an object are its masked depth pixels back-projected (with depth), or the
 structure-from-motion points (without). A candidate is kept only if the *other* views agree that
-it belongs to the object: of the views that see it (in front of the camera, inside the image, not
-behind the surface that view's depth shows), at least :data:`MIN_AGREEMENT` must label its pixel
-with the object. A mask pixel that leaked onto the far wall lands on the wall in every other view
+it belongs to the object: of the views that see it, at least :data:`MIN_AGREEMENT` must label its
+pixel with the object. A view sees a point where it lands in front of the camera, inside the
+image and, with depth, not behind the surface that view's depth shows; without depth, where the
+point's SfM track says the view observed it (a table point behind the object is hidden there,
+and would otherwise vote for the object). A mask pixel that leaked onto the far wall lands on the wall in every other view
 and is dropped; so are the flying pixels of depth edges. The tight box is the kept points' extent
 between the 0.5 % and 99.5 % quantiles per axis, and the loose box grows it as the render stage
 does (:func:`objnerf.geometry.loose_box`).
@@ -33,6 +35,7 @@ class MaskedView:
     c2w: np.ndarray  # OpenGL axes, metres once the world is metric
     ids: np.ndarray  # H x W uint16 instance ids
     depth: np.ndarray | None  # H x W z-depth, metres, 0 = unknown
+    observed: np.ndarray | None = None  # indices of the SfM points this view observed (their tracks)
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,10 @@ def agreement(points: np.ndarray, views: list[MaskedView], object_id: int) -> tu
             pixels, z = project(points, view.c2w, k.fl_x, k.fl_y, k.cx, k.cy)
         pixels = np.where(np.isfinite(pixels), pixels, -1.0)
         col, row = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
-        inside = np.flatnonzero((z > 0) & (col >= 0) & (col < k.w) & (row >= 0) & (row < k.h))
+        in_view = (z > 0) & (col >= 0) & (col < k.w) & (row >= 0) & (row < k.h)
+        if view.observed is not None:
+            in_view &= np.isin(np.arange(len(points)), view.observed)
+        inside = np.flatnonzero(in_view)
         if view.depth is not None:
             surface = view.depth[row[inside], col[inside]]
             hidden = (surface > 0) & (z[inside] > surface * (1 + DEPTH_SLACK))

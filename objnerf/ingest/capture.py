@@ -41,6 +41,7 @@ class CaptureFrame:
     camera: Any  # pycolmap.Camera: size, intrinsics and distortion of this image
     c2w: np.ndarray  # 4 x 4, camera-to-world, OpenGL axes
     depth_path: Path | None = None
+    observed: np.ndarray | None = None  # indices into Capture.points of what this image observed
 
 
 @dataclass
@@ -86,6 +87,8 @@ def read_colmap(source: Path) -> Capture:
     image_dir = source / "images"
     if not image_dir.is_dir():
         raise ObjnerfError(image_dir, "folder not found (a COLMAP capture keeps its images in images/)")
+    point_ids = sorted(model.points3D)
+    point_index = {point_id: index for index, point_id in enumerate(point_ids)}
     frames, missing = [], []
     for image in sorted(model.images.values(), key=lambda im: im.name):
         if not image.has_pose:
@@ -97,7 +100,8 @@ def read_colmap(source: Path) -> Capture:
         world_to_camera = np.eye(4)
         world_to_camera[:3] = image.cam_from_world().matrix()
         c2w = np.linalg.inv(world_to_camera) @ OPENCV_TO_OPENGL
-        frames.append(CaptureFrame(Path(image.name).stem, path, model.cameras[image.camera_id], c2w))
+        observed = np.array(sorted(point_index[p.point3D_id] for p in image.points2D if p.has_point3D()), dtype=np.int64)
+        frames.append(CaptureFrame(Path(image.name).stem, path, model.cameras[image.camera_id], c2w, observed=observed))
     if missing:
         raise ObjnerfError(model_dir, f"{len(missing)} of the model's images are not in {image_dir} "
                            f"(first: {missing[0]!r}): the model and the folder do not match")
@@ -106,7 +110,10 @@ def read_colmap(source: Path) -> Capture:
     unique_names(frames, model_dir)
     registered = {frame.image_path.name for frame in frames}
     unregistered = sorted(p.name for p in image_dir.iterdir() if p.suffix in IMAGE_SUFFIXES and p.name not in registered)
-    points = np.array([p.xyz for p in model.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    points = np.array([model.points3D[i].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)
+    if not any(len(frame.observed) for frame in frames):  # points without tracks: visibility unknown
+        for frame in frames:
+            frame.observed = None
     return Capture(frames, points=points if len(points) else None,
                    notes={"model": str(model_dir), "unregistered_images": unregistered})
 

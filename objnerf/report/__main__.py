@@ -1,4 +1,5 @@
-"""``python -m objnerf.report step=aggregate|figures study=PROFILE results=DIR``.
+"""``python -m objnerf.report step=aggregate|figures study=PROFILE results=DIR``
+(and ``step=user results=results/user/NAME``, a user's scene: :mod:`objnerf.report.user`).
 
 - ``aggregate``: ``results/metrics.csv``, one row per (experiment, training run): every axis of
   the run as a column and every metric of its ``metrics.json``;
@@ -244,8 +245,12 @@ def main(cfg: DictConfig) -> None:
     elif cfg.step == "figures":
         figures(cfg.study, results)
         print(f"wrote {results / 'report'}")
+    elif cfg.step == "user":
+        from objnerf.report.user import user_report
+
+        print(f"wrote {user_report(results)}")
     else:
-        raise ConfigError("step", f"must be aggregate or figures, got {cfg.step!r}")
+        raise ConfigError("step", f"must be aggregate, figures or user, got {cfg.step!r}")
 
 
 if __name__ == "__main__":

@@ -105,6 +105,8 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
     provenance.set_threads(cfg.train.threads)
     device = resolve_device(cfg.train.device)
     setup = prepare(cfg)
+    if cfg.train.depth and any(frame.depth_path is None for frame in setup.train_frames):
+        raise ConfigError("train.depth", f"{cfg.data} has no depth maps for its training frames: set train.depth=false")
     trainer = Trainer(cfg, setup, device)
     checkpoint = out_dir.with_name(f".{out_dir.name}.checkpoint.pt")
     key = fingerprint(cfg, trainer.compute)

@@ -3,9 +3,11 @@
 import sys
 from pathlib import Path
 
+from snakemake.exceptions import WorkflowError
 from snakemake.utils import validate
 
 from objnerf import workflow as study
+from objnerf.dataset import load_dataset
 
 PYTHON = sys.executable
 validate(config, "../schemas/config.schema.yaml")  # unknown keys fail here, with defaults filled in
@@ -17,6 +19,27 @@ study.check_stage_configs(PROFILE, EXPERIMENTS)  # each stage's config composed 
 
 def run_dirs(experiment=None):
     return sorted({str(RESULTS / run.run_dir) for run in RUNS if experiment in (None, run.experiment)})
+
+
+def user_scene():
+    """The user's capture (target user_scene), from --config scene=... format=... instances=..."""
+    try:
+        return study.user_scene(config)
+    except ValueError as err:
+        raise WorkflowError(str(err))
+
+
+def ingested(name):
+    """The user's scene once ingested (after the checkpoint): its objects and whether it has depth."""
+    return load_dataset(checkpoints.ingest_user_scene.get(name=name).output[0], check_files=False)
+
+
+def ingested_has_depth(name):
+    return all(frame.depth_path is not None for frame in ingested(name).frames)
+
+
+def user_object_runs(wildcards):
+    return [RESULTS / "user" / wildcards.name / "runs" / obj.name for obj in ingested(wildcards.name).objects]
 
 
 def quoted(args):

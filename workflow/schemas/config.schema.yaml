@@ -14,3 +14,29 @@ properties:
     type: string
     description: the results folder
     default: results
+  # a user's own capture (target user_scene; README "Your own data")
+  scene:
+    type: string
+    description: the capture folder (COLMAP images/ + sparse/0, or nerfstudio transforms.json)
+  format:
+    type: string
+    enum: [colmap, nerfstudio]
+  instances:
+    type: string
+    description: folder of instance-id PNGs named like the images
+  depths:
+    type: string
+    description: folder of depth images named like the images (needs depth_scale)
+  depth_scale:
+    type: number
+    description: metres per depth-file unit (0.001 for millimetre PNGs)
+  objects:
+    type: string
+    description: 'JSON naming the instance ids, {"1": "ball", ...}'
+  name:
+    type: string
+    description: the scene's folder under results/user/ (default the capture folder's name)
+  train_overrides:
+    type: string
+    description: 'extra train-stage overrides, space-separated ("train.steps=500")'
+    default: ""
