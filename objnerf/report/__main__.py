@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 from omegaconf import DictConfig
 
@@ -23,6 +22,7 @@ from objnerf import io
 from objnerf.cli import stage_main
 from objnerf.errors import ConfigError, ObjnerfError
 from objnerf import workflow as study
+from objnerf.report import figures
 
 # Paper Table II: (masks, depth, poses) -> (depth MAE cm mean, std, IoU % mean, std)
 PAPER_TABLE2 = {
@@ -118,119 +118,19 @@ def surface_table(frame: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _figure(frame: pd.DataFrame, x: str, hue: str, style: str | None, path: Path, title: str, facet: str | None = None) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import seaborn as sns
-
-    if frame.empty:
-        _placeholder(path, f"{title}: no runs of this experiment in this profile")
-        return
-    facets = [None] if facet is None else sorted(frame[facet].dropna().unique())
-    fig, axes = plt.subplots(2, len(facets), figsize=(4.5 * len(facets), 6.5), squeeze=False)
-    for column, value in enumerate(facets):
-        part = frame if value is None else frame[frame[facet] == value]
-        for row, metric in enumerate(["depth_mae_cm", "iou"]):
-            ax = axes[row][column]
-            if part.empty:
-                ax.set_visible(False)
-                continue
-            sns.lineplot(data=part, x=x, y=metric, hue=hue, style=style, marker="o", errorbar="sd", ax=ax)
-            ax.set_ylabel("depth MAE (cm)" if metric == "depth_mae_cm" else "IoU")
-            if value is not None and row == 0:
-                ax.set_title(f"{facet} = {value}")
-    fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _placeholder(path: Path, text: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 1.5))
-    ax.text(0.5, 0.5, text, ha="center", va="center")
-    ax.axis("off")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def pose_figure(frame: pd.DataFrame, path: Path) -> None:
-    rows = frame[frame.experiment == "pose_noise"].copy()
-    if rows.empty:
-        _placeholder(path, "Pose noise: no runs of this experiment in this profile")
-        return
-    rows["setting"] = ["depth " + ("on" if d else "off") + (", extr" if e else "") for d, e in zip(rows.depth, rows.extrinsics)]
-    translation = rows[rows.sigma_r_deg == 0].assign(noise=lambda d: d.sigma_t_cm, kind="translation (cm)")
-    rotation = rows[rows.sigma_t_cm == 0].assign(noise=lambda d: d.sigma_r_deg, kind="rotation (deg)")
-    _figure(pd.concat([translation, rotation]), "noise", "setting", None, path,
-            "Pose noise (paper Fig. 9), evaluated on the training views", facet="kind")
-
-
-def crop_to_content(image: np.ndarray, margin: float = 0.3) -> np.ndarray:
-    """The part of a silhouette preview around its non-black pixels, with a margin."""
-    rows, cols = np.nonzero(image.any(axis=2))
-    if len(rows) == 0:
-        return image
-    pad = int(margin * max(rows.max() - rows.min(), cols.max() - cols.min())) + 2
-    return image[max(rows.min() - pad, 0):rows.max() + pad + 1, max(cols.min() - pad, 0):cols.max() + pad + 1]
-
-
-def qualitative(frame: pd.DataFrame, results: Path, path: Path) -> None:
-    """Silhouettes over the truth for one object and view at each mask-noise level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = frame[frame.experiment == "instance_noise"]
-    if rows.empty:
-        _placeholder(path, "Instance noise: no runs of this experiment in this profile")
-        return
-    rows = rows.sort_values("target_iou", ascending=False)
-    rows = rows[rows.object == rows.object.iloc[0]]
-    panels = []
-    for _, row in rows.iterrows():
-        previews = sorted((results / row.run_dir / "renders").glob("*_silhouette.png"))
-        if previews:
-            panels.append((row, crop_to_content(io.read_rgb(previews[0]))))
-    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(2.6 * max(1, len(panels)), 2.8), squeeze=False)
-    for ax, (row, image) in zip(axes[0], panels):
-        ax.imshow(image)
-        ax.set_title(f"IoU {row.target_iou:g}, depth {'on' if row.depth else 'off'}", fontsize=8)
-        ax.axis("off")
-    fig.suptitle("Rendered silhouette vs truth (white both, red NeRF only, blue truth only)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def figures(profile: str, results: Path) -> None:
+def write_report(profile: str, results: Path) -> None:
     frame = pd.read_csv(results / "metrics.csv")
     report = results / "report"
     with io.StagedDir(report, marker="table2.md") as staging:
         md, tex = table2(frame)
         (staging.path / "table2.md").write_text(md)
         (staging.path / "table2.tex").write_text(tex)
-        base = frame[frame.experiment == "baseline"].assign(depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
-        _figure(base, "n_views", "depth_loss", "radius", staging.path / "baseline.png", "Baseline (paper Fig. 7)")
-        noisy = frame[frame.experiment == "instance_noise"].assign(depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
-        _figure(noisy, "target_iou", "depth_loss", "n_views", staging.path / "instance_noise.png", "Instance-mask noise (paper Fig. 8)")
-        pose_figure(frame, staging.path / "pose_noise.png")
-        robust = frame[frame.experiment == "mask_robust"].assign(
-            mode=lambda d: d.robust.map({True: "mask-robust (ours)", False: "paper"}),
-            depth_loss=lambda d: d.depth.map({True: "depth", False: "no depth"}))
-        _figure(robust, "target_iou", "mode", "depth_loss", staging.path / "mask_robust.png",
-                "Mask-robust training (ours) on noisy masks")
+        figures.baseline_figure(frame, staging.path / "baseline.png")
+        figures.instance_noise_figure(frame, staging.path / "instance_noise.png")
+        figures.pose_noise_figure(frame, staging.path / "pose_noise.png")
+        figures.mask_robust_figure(frame, staging.path / "mask_robust.png")
         (staging.path / "surface.md").write_text(surface_table(frame))
-        qualitative(frame, results, staging.path / "qualitative.png")
+        figures.qualitative_figure(frame, results, staging.path / "qualitative.png")
 
 
 @stage_main("report")
@@ -243,7 +143,7 @@ def main(cfg: DictConfig) -> None:
         partial.replace(results / "metrics.csv")
         print(f"wrote {results / 'metrics.csv'}: {len(frame)} rows")
     elif cfg.step == "figures":
-        figures(cfg.study, results)
+        write_report(cfg.study, results)
         print(f"wrote {results / 'report'}")
     elif cfg.step == "user":
         from objnerf.report.user import user_report

@@ -16,19 +16,10 @@ import pandas as pd
 from objnerf import io
 from objnerf.dataset import load_dataset
 from objnerf.errors import ObjnerfError
+from objnerf.report.figures import around
 
 COLUMNS = ["object", "iou", "depth_mae_cm", "psnr", "n_eval_views", "steps", "train_seconds", "mesh_faces"]
 VIEWS = 3
-
-
-def around_object(silhouette: np.ndarray, margin: float = 0.6) -> tuple[slice, slice]:
-    """Rows and columns around a silhouette preview's non-black pixels, with a margin, so that a
-    small object fills its panel; the whole image if the preview is empty."""
-    rows, cols = np.nonzero(silhouette.any(axis=2))
-    if len(rows) == 0:
-        return slice(None), slice(None)
-    pad = int(margin * max(rows.ptp(), cols.ptp())) + 2
-    return slice(max(rows.min() - pad, 0), rows.max() + pad + 1), slice(max(cols.min() - pad, 0), cols.max() + pad + 1)
 
 
 def panel(dataset, runs: dict[str, Path], path: Path) -> None:
@@ -47,7 +38,7 @@ def panel(dataset, runs: dict[str, Path], path: Path) -> None:
                          io.read_rgb(run / "renders" / f"{frame}_colour.png"), io.read_rgb(preview)))
     fig, axes = plt.subplots(max(1, len(rows)), 3, figsize=(7.5, 2.2 * max(1, len(rows))), squeeze=False)
     for ax_row, (name, frame, photo, colour, silhouette) in zip(axes, rows):
-        window = around_object(silhouette)
+        window = around(silhouette, margin=0.6)
         for ax, image, title in zip(ax_row, (photo[window], colour[window], silhouette[window]),
                                     (f"{name}, frame {frame}", "NeRF colour", "silhouette vs mask")):
             ax.imshow(image)

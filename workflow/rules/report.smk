@@ -21,14 +21,19 @@ rule report:
     input:
         RESULTS / "metrics.csv",
     output:
-        table_md=RESULTS / "report" / "table2.md",
+        table_md=report(RESULTS / "report" / "table2.md", caption="../../workflow/report/table2.rst", category="Tables"),
         table_tex=RESULTS / "report" / "table2.tex",
         baseline=report(RESULTS / "report" / "baseline.png", caption="../../workflow/report/baseline.rst", category="Figures"),
-        instance_noise=report(RESULTS / "report" / "instance_noise.png", category="Figures"),
-        pose_noise=report(RESULTS / "report" / "pose_noise.png", category="Figures"),
-        mask_robust=report(RESULTS / "report" / "mask_robust.png", category="Figures"),
+        baseline_svg=RESULTS / "report" / "baseline.svg",
+        instance_noise=report(RESULTS / "report" / "instance_noise.png", caption="../../workflow/report/instance_noise.rst", category="Figures"),
+        instance_noise_svg=RESULTS / "report" / "instance_noise.svg",
+        pose_noise=report(RESULTS / "report" / "pose_noise.png", caption="../../workflow/report/pose_noise.rst", category="Figures"),
+        pose_noise_svg=RESULTS / "report" / "pose_noise.svg",
+        mask_robust=report(RESULTS / "report" / "mask_robust.png", caption="../../workflow/report/mask_robust.rst", category="Figures"),
+        mask_robust_svg=RESULTS / "report" / "mask_robust.svg",
         surface=RESULTS / "report" / "surface.md",
-        qualitative=report(RESULTS / "report" / "qualitative.png", category="Figures"),
+        qualitative=report(RESULTS / "report" / "qualitative.png", caption="../../workflow/report/qualitative.rst", category="Figures"),
+        qualitative_svg=RESULTS / "report" / "qualitative.svg",
     log:
         RESULTS / "logs" / "report.log",
     params:
