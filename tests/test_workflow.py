@@ -59,6 +59,8 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
     for name in ("table2.md", "table2.tex", "baseline.png", "instance_noise.png", "pose_noise.png", "mask_robust.png",
                  "surface.md", "qualitative.png"):
         assert (results / "report" / name).stat().st_size > 0, name
+        if name.endswith(".png"):  # every figure also as a vector graphic
+            assert (results / "report" / name).with_suffix(".svg").read_text().lstrip().startswith("<?xml"), name
     table = (results / "report" / "table2.md").read_text()
     assert "0.5 ± 0.3" in table and "Segmenter" in table  # the paper's values beside ours
     again = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}", "-n")

@@ -154,6 +154,68 @@ def analysis_view(intrinsics: Intrinsics, c2w: np.ndarray, ids: np.ndarray, dept
     return boxes.MaskedView(small, c2w, shrink(ids), None if depth is None else shrink(depth), observed)
 
 
+def write_frames(cfg: DictConfig, capture: Capture, target: Intrinsics, names: dict[int, str] | None,
+                 depth_scale: float | None, writer: DatasetWriter) -> tuple[list[boxes.MaskedView], int, set[int]]:
+    """Each frame's image, instance map and depth, checked, in the target camera, written into
+    the staging folder; returns the small views the boxes and the scale are found from, how many
+    frames were resampled, and every instance id the masks hold."""
+    views, resampled, found_ids = [], 0, set()
+    for frame in tqdm(capture.frames, desc="ingest", unit="frame", dynamic_ncols=True):
+        size = (int(frame.camera.height), int(frame.camera.width))
+        rgb = read_capture_image(frame.image_path, size)
+        ids = read_capture_ids(instance_file(cfg, frame), size)
+        depth_path = depth_file(cfg, frame)
+        depth = None if depth_path is None else read_capture_depth(depth_path, size, depth_scale)
+        if not is_target(frame.camera, target):
+            maps = resampling_maps(frame.camera, target)
+            rgb, ids = resample(rgb, maps, nearest=False), resample(ids, maps, nearest=True)
+            depth = None if depth is None else resample(depth, maps, nearest=True)
+            resampled += 1
+        found_ids.update(np.unique(ids).tolist())
+        if names is not None:
+            ids[~np.isin(ids, list(names))] = 0
+        io.write_rgb(writer.staged(f"images/{frame.name}.png"), rgb)
+        io.write_instances(writer.staged(f"instances/{frame.name}.png"), ids)
+        if depth is not None:
+            io.write_depth(writer.staged(f"depth/{frame.name}.npy"), depth)
+        views.append(analysis_view(target, frame.c2w.copy(), ids, depth, frame.observed))
+    return views, resampled, found_ids
+
+
+def metric_world(cfg: DictConfig, views: list[boxes.MaskedView]) -> tuple[float, dict]:
+    """Metres per capture unit (1 unless the depth says otherwise) and the scale report."""
+    if not all(view.depth is not None for view in views):
+        return 1.0, {"checked": False, "world_units": "capture (no depth to fix the scale)"}
+    check = scale.metric_scale([scale.DepthView(v.intrinsics, v.c2w, v.depth) for v in views], cfg.seed)
+    near_one = abs(check.scale - 1.0) <= 0.01
+    rescale = cfg.metric and check.confirmed and not near_one
+    units = "metres" if check.confirmed and (rescale or near_one) else \
+        "unconfirmed: the depth maps agree with no scale of the poses"
+    return (check.scale if rescale else 1.0), {
+        "checked": True, "confirmed": check.confirmed, "metres_per_capture_unit": check.scale, "rescaled": rescale,
+        "inlier_fraction": check.inlier_fraction, "inlier_fraction_unscaled": check.inlier_fraction_unscaled,
+        "world_units": units}
+
+
+def scene_objects(cfg: DictConfig, names: dict[int, str] | None, found_ids: set[int], train_views: list[boxes.MaskedView],
+                  points: np.ndarray | None) -> tuple[list[SceneObject], dict]:
+    """The objects (named, or every id found) with their boxes, and what the boxes came from."""
+    if names is None:
+        names = {i: f"object_{i}" for i in sorted(found_ids - {0})}
+    missing = [f"{name!r} (id {i})" for i, name in names.items() if i not in found_ids]
+    if missing:
+        raise ObjnerfError(cfg.objects, f"{', '.join(missing)} appear in no mask")
+    if not names:
+        raise ObjnerfError(cfg.instances, "no mask holds any object id (0 is background)")
+    objects, report = [], {}
+    for object_id, name in tqdm(sorted(names.items()), desc="object boxes", unit="object", dynamic_ncols=True):
+        box = boxes.object_box(train_views, object_id, name, points, cfg.seed)
+        objects.append(SceneObject(id=object_id, name=name, aabb=box.loose, aabb_tight=box.tight))
+        report[name] = {"id": object_id, "from": box.source, "candidate_points": box.candidates,
+                        "kept_points": box.kept, "aabb_tight": box.tight.tolist(), "aabb": box.loose.tolist()}
+    return objects, report
+
+
 def ingest(cfg: DictConfig) -> Path:
     check_config(cfg)
     io.check_output_dir(Path(cfg.out_dir), TRANSFORMS)
@@ -164,60 +226,17 @@ def ingest(cfg: DictConfig) -> Path:
     test_names, split_rule = held_out(cfg, capture)
     target = pinhole_of(capture.frames[0].camera)
     with DatasetWriter(cfg.out_dir) as writer:
-        views, resampled, found_ids = [], 0, set()
-        for frame in tqdm(capture.frames, desc="ingest", unit="frame", dynamic_ncols=True):
-            size = (int(frame.camera.height), int(frame.camera.width))
-            rgb = read_capture_image(frame.image_path, size)
-            ids = read_capture_ids(instance_file(cfg, frame), size)
-            depth_path = depth_file(cfg, frame)
-            depth = None if depth_path is None else read_capture_depth(depth_path, size, depth_scale)
-            if not is_target(frame.camera, target):
-                maps = resampling_maps(frame.camera, target)
-                rgb, ids = resample(rgb, maps, nearest=False), resample(ids, maps, nearest=True)
-                depth = None if depth is None else resample(depth, maps, nearest=True)
-                resampled += 1
-            found_ids.update(np.unique(ids).tolist())
-            if names is not None:
-                ids[~np.isin(ids, list(names))] = 0
-            io.write_rgb(writer.staged(f"images/{frame.name}.png"), rgb)
-            io.write_instances(writer.staged(f"instances/{frame.name}.png"), ids)
-            if depth is not None:
-                io.write_depth(writer.staged(f"depth/{frame.name}.npy"), depth)
-            views.append(analysis_view(target, frame.c2w.copy(), ids, depth, frame.observed))
+        views, resampled, found_ids = write_frames(cfg, capture, target, names, depth_scale, writer)
         has_depth = all(view.depth is not None for view in views)
-
-        metres_per_unit, scale_report = 1.0, {"checked": False, "world_units": "capture (no depth to fix the scale)"}
-        if has_depth:
-            check = scale.metric_scale([scale.DepthView(v.intrinsics, v.c2w, v.depth) for v in views], cfg.seed)
-            rescale = cfg.metric and check.confirmed and abs(check.scale - 1.0) > 0.01
-            metres_per_unit = check.scale if rescale else 1.0
-            scale_report = {"checked": True, "confirmed": check.confirmed, "metres_per_capture_unit": check.scale,
-                            "rescaled": rescale, "inlier_fraction": check.inlier_fraction,
-                            "inlier_fraction_unscaled": check.inlier_fraction_unscaled,
-                            "world_units": "metres" if (check.confirmed and (rescale or abs(check.scale - 1) <= 0.01))
-                            else "unconfirmed: the depth maps agree with no scale of the poses"}
+        metres_per_unit, scale_report = metric_world(cfg, views)
         for view in views:
             view.c2w[:3, 3] *= metres_per_unit
         points = None if capture.points is None else capture.points * metres_per_unit
-
-        ids_seen = sorted(i for i in found_ids if i != 0)
-        if names is None:
-            names = {i: f"object_{i}" for i in ids_seen}
-        missing = [f"{name!r} (id {i})" for i, name in names.items() if i not in found_ids]
-        if missing:
-            raise ObjnerfError(cfg.objects, f"{', '.join(missing)} appear in no mask")
-        if not names:
-            raise ObjnerfError(cfg.instances, "no mask holds any object id (0 is background)")
         train_views = [view for view, frame in zip(views, capture.frames) if frame.name not in test_names]
         if not train_views or len(train_views) == len(views):
             raise ObjnerfError("test_every", f"{len(views) - len(train_views)} of {len(views)} frames held out: "
                                "a dataset needs training and test frames")
-        objects, object_report = [], {}
-        for object_id, name in tqdm(sorted(names.items()), desc="object boxes", unit="object", dynamic_ncols=True):
-            box = boxes.object_box(train_views, object_id, name, points, cfg.seed)
-            objects.append(SceneObject(id=object_id, name=name, aabb=box.loose, aabb_tight=box.tight))
-            object_report[name] = {"id": object_id, "from": box.source, "candidate_points": box.candidates,
-                                   "kept_points": box.kept, "aabb_tight": box.tight.tolist(), "aabb": box.loose.tolist()}
+        objects, object_report = scene_objects(cfg, names, found_ids, train_views, points)
 
         frames = []
         for frame, view in zip(capture.frames, views):
@@ -235,7 +254,7 @@ def ingest(cfg: DictConfig) -> Path:
                   "held_out": split_rule, "resampled_frames": resampled, "depth": has_depth,
                   "depth_scale": depth_scale if has_depth else None, "scale": scale_report,
                   "objects": object_report, "capture": capture.notes,
-                  "ignored_ids": sorted(set(ids_seen) - set(names)),  # in masks, not named in objects=
+                  "ignored_ids": sorted(found_ids - {0} - {o.id for o in objects}),  # in masks, not named in objects=
                   "runtime_s": time.perf_counter() - start}
         writer.commit(dataset, report)
     return writer.out_dir
