@@ -50,12 +50,16 @@ def main(path: str) -> None:
         cells = [f"{v}: {value(r, 'depth_mae_cm'):.3f} / {100 * value(r, 'iou'):.2f}" for v, r in rows.groupby("n_views")]
         print(f"  depth {'on ' if depth else 'off'}: " + ", ".join(cells))
 
-    print(f"## 3. distance ({most} views): radius 1.1 against 0.6")
+    print(f"## 3. distance ({most} views): radius 1.1 against 0.6, per object and over all")
     for depth in (False, True):
-        near = base[(base.n_views == most) & (base.radius == 0.6) & (base.depth == depth)]
-        far = base[(base.n_views == most) & (base.radius == 1.1) & (base.depth == depth)]
-        print(f"  depth {'on ' if depth else 'off'}: depth MAE {value(near, 'depth_mae_cm'):.3f} -> {value(far, 'depth_mae_cm'):.3f} cm, "
-              f"IoU {100 * value(near, 'iou'):.2f} -> {100 * value(far, 'iou'):.2f} %")
+        near = base[(base.n_views == most) & (base.radius == 0.6) & (base.depth == depth)].set_index("object")
+        far = base[(base.n_views == most) & (base.radius == 1.1) & (base.depth == depth)].set_index("object")
+        both = near.index.intersection(far.index)
+        cells = [f"{o} {near.depth_mae_cm[o]:.3f} -> {far.depth_mae_cm[o]:.3f} cm, {100 * near.iou[o]:.1f} -> {100 * far.iou[o]:.1f} %"
+                 for o in both]
+        print(f"  depth {'on ' if depth else 'off'}: " + "; ".join(cells))
+        print(f"    mean: depth MAE {near.depth_mae_cm[both].mean():.3f} -> {far.depth_mae_cm[both].mean():.3f} cm, "
+              f"IoU {100 * near.iou[both].mean():.2f} -> {100 * far.iou[both].mean():.2f} %")
 
     print("## 4. mask noise: IoU % and depth MAE cm at training-mask IoU 1.0 and the lowest")
     noise = frame[(frame.experiment == "instance_noise") & ~frame.robust]
