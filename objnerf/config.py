@@ -223,6 +223,7 @@ class TrainSettings:
     depth: bool = MISSING
     depth_weight: float = MISSING
     surface_colour_weight: float = MISSING  # ours; 0 = the paper's loss
+    positive_opacity_weight: float = MISSING  # ours; 0 = the paper's loss
     optimize_extrinsics: bool = MISSING
     lr: float = MISSING
     extrinsics_lr_start: float = MISSING

@@ -25,7 +25,8 @@ def rendered(colour, surface_colour, opacity, depth, final_transmittance) -> Ren
                         depth=as_tensor(depth), final_transmittance=as_tensor(final_transmittance), n_samples=0)
 
 
-WEIGHTS = OmegaConf.create({"depth_weight": 3.0, "depth_max_transmittance": 1e-4, "surface_colour_weight": 0.5})
+WEIGHTS = OmegaConf.create({"depth_weight": 3.0, "depth_max_transmittance": 1e-4, "surface_colour_weight": 0.5,
+                            "positive_opacity_weight": 0.0})
 
 
 def test_total_loss_by_hand():
@@ -48,6 +49,38 @@ def test_total_loss_by_hand():
     paper = OmegaConf.merge(WEIGHTS, {"surface_colour_weight": 0.0})
     assert float(losses.total_loss(out, positive, pixel, background, distance, paper, batch_size=4)) == \
         pytest.approx((0.5 + 0.3 + 0.4 + 0.6) / 4, abs=1e-6)
+    # positive opacity: -log O on the positive rays 0 (O = 1: nothing) and 2 (O = 0.5: log 2), times 0.2
+    with_opacity = OmegaConf.merge(WEIGHTS, {"positive_opacity_weight": 0.2})
+    assert float(losses.total_loss(out, positive, pixel, background, distance, with_opacity, batch_size=4)) == \
+        pytest.approx(expected + 0.2 * math.log(2) / 4, abs=1e-5)
+
+
+def test_positive_opacity_term_keeps_its_pull_on_an_empty_ray():
+    """On a ray through two samples of raw density ``x`` (``sigma = exp(x)``), the gradient of
+    the paper's colour error with respect to ``x`` vanishes like ``O`` as the ray empties; that of
+    ``-log O`` tends to -1 (float64, against the closed form ``d(-log O)/dx = -(1 - O) s / O`` with
+    ``s = sum sigma_i delta_i``, ``O = 1 - exp(-s)``)."""
+    from objnerf.train.render import compositing_weights, sum_by_ray
+
+    def gradients(x: float) -> tuple[float, float, float]:
+        raw = torch.tensor([x, x], dtype=torch.float64, requires_grad=True)
+        deltas = torch.full((2,), 0.01, dtype=torch.float64)
+        weights, _ = compositing_weights(torch.exp(raw), deltas, torch.tensor([0, 0]), 1)
+        opacity = sum_by_ray(weights, torch.tensor([0, 0]), 1)
+        colour = opacity[:, None] * torch.tensor([[0.8, 0.2, 0.2]], dtype=torch.float64)  # over a black background
+        colour_grad = torch.autograd.grad(losses.photometric_error(colour, torch.tensor([[0.8, 0.2, 0.2]],
+                                                                                         dtype=torch.float64)).sum(), raw,
+                                          retain_graph=True)[0]
+        opacity_grad = torch.autograd.grad(losses.positive_opacity_error(opacity, torch.tensor([True]), eps=0.0).sum(), raw)[0]
+        s = 2 * math.exp(x) * 0.01
+        closed = -math.exp(-s) * s / -math.expm1(-s)
+        return float(colour_grad.sum()), float(opacity_grad.sum()), closed
+
+    for x in (-5.0, -10.0, -15.0):
+        colour_grad, opacity_grad, closed = gradients(x)
+        assert opacity_grad == pytest.approx(closed, rel=1e-6)
+        assert opacity_grad == pytest.approx(-1.0, abs=1e-3)
+        assert abs(colour_grad) < 1e-3 * math.exp(x + 5)  # the colour's pull dies with the density
 
 
 def test_depth_term_needs_a_positive_opaque_ray_with_depth():

@@ -314,6 +314,7 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
                                            ("train.adam_betas=[0.9]", "train.adam_betas"),
                                            ("train.occupancy_threshold=1", "train.occupancy_threshold"),
                                            ("train.surface_colour_weight=-1", "train.surface_colour_weight"),
+                                           ("train.positive_opacity_weight=-1", "train.positive_opacity_weight"),
                                            ("train.samples_per_step=0", "train.samples_per_step"),
                                            ("train.positive_fraction=1.5", "train.positive_fraction"),
                                            ("train.rays_per_step=300000", "train.rays_per_step"),
@@ -591,7 +592,8 @@ def test_the_mask_robust_mode_ignores_the_rays_the_field_disputes(cup_close: Pat
     assert 0 < int(keep.sum()) <= len(keep)
     target = torch.where(positive[:, None], seen["pixel"], seen["background"])
     per_ray = losses.photometric_error(out.colour, target) + cfg.train.surface_colour_weight * \
-        losses.surface_colour_error(out.surface_colour, seen["pixel"], positive)
+        losses.surface_colour_error(out.surface_colour, seen["pixel"], positive) + \
+        cfg.train.positive_opacity_weight * losses.positive_opacity_error(out.opacity, positive)
     supervised = losses.depth_supervised(positive, seen["distance"], out.final_transmittance, cfg.train.depth_max_transmittance)
     per_ray = per_ray + cfg.train.depth_weight * losses.depth_error(out.depth, seen["distance"], supervised)
     assert loss == pytest.approx(float((per_ray * keep).sum().detach()) / 1024, rel=1e-5)

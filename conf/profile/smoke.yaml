@@ -2,8 +2,10 @@
 # on each swept axis, with and without depth) and all eight cells of Table II over the four
 # objects, in under 20 minutes on 2 cores from an empty results/. The curves use one or two
 # objects; the full local study is profile=study. Sizes by measurement (README, "Choosing the
-# profiles' sizes"): 320x240 renders (structure from motion and the bluebell's stems need them),
-# the small field at 1000 steps of 1024 rays, past the knee of the quality-against-time curve.
+# profiles' sizes"): 320x240 renders (structure from motion needs them; the bluebell's flowers
+# trained at 0.44 IoU at 320x240 and at 640x480 alike until train.positive_opacity_weight, 0.80
+# with it: docs/design.md), the small field at 1000 steps of 1024 rays, past the knee of the
+# quality-against-time curve.
 name: smoke
 render:
   width: 320
@@ -24,7 +26,7 @@ train:
 eval:
   previews: 1
   max_views: 5        # the pose-noise runs score their training views: five of them
-  mesh: {resolution: 96, samples: 10000}
+  mesh: {resolution: 96, samples: 5000}
 experiments:
   baseline:
     objects: [cup, bluebell]

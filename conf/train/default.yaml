@@ -25,6 +25,7 @@ depth: true
 depth_weight: 3.0        # the paper's w_depth
 depth_max_transmittance: 1.0e-4   # the paper: the depth term sees rays with T_N below this
 surface_colour_weight: 0.3    # ours (objnerf/train/losses.py): keeps dark objects from a black fog; 0 = the paper's loss (train=paper)
+positive_opacity_weight: 0.1  # ours (objnerf/train/losses.py): -log O on positive rays keeps thin parts from dying out; 0 = the paper's loss (train=paper)
 optimize_extrinsics: false
 lr: 0.01                 # Instant-NGP
 lr_end_fraction: 0.1     # ours: the field's learning rate decays exponentially to this fraction of lr

@@ -76,7 +76,10 @@ def curves(ax, frame: pd.DataFrame, x: str, metric: str, scale: float, colour_by
             mean, spread = stats["mean"] * scale, stats["std"].fillna(0.0) * scale
             name = label(colour_by, colour_value) + ("" if style_by is None else f", {label(style_by, style_value)}")
             ax.plot(stats.index, mean, style, color=colour, lw=2, marker="o", ms=4, label=name)
-            ax.fill_between(stats.index, mean - spread, mean + spread, color=colour, alpha=0.12, lw=0)
+            low, high = mean - spread, mean + spread
+            if metric == "iou":  # a share: a band past 100 % would show nothing real
+                low, high = low.clip(lower=0.0), high.clip(upper=scale)
+            ax.fill_between(stats.index, low, high, color=colour, alpha=0.12, lw=0)
 
 
 def curve_figure(frame: pd.DataFrame, x: str, xlabel: str, colour_by: str, style_by: str | None, path: Path,
@@ -100,8 +103,11 @@ def curve_figure(frame: pd.DataFrame, x: str, xlabel: str, colour_by: str, style
     handles, labels = axes[0][0].get_legend_handles_labels()
     n_objects = frame.object.nunique()
     fig.suptitle(f"{title}\nmean over {n_objects} object{'s' * (n_objects > 1)} (band: ±1 std; faint: each object)", fontsize=10)
-    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    # two entries a column of panels, so that a one-column figure keeps its legend inside it
+    columns = max(1, min(len(labels), 2 * len(facets)))
+    rows = -(-len(labels) // columns)
+    fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.02 + 0.035 * rows, 1, 1))
     return save(fig, path)
 
 

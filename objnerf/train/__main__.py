@@ -9,7 +9,9 @@ background, as Instant-NGP does, so empty space is the only way to match it), ma
 left out. ``L = mean_R ||e_rgb||_2 + w_depth * sum_{R_d} |e_depth| / |R|``: the paper's sums
 divided by the batch size (``objnerf/train/losses.py``). Ours: ``w_surf * sum_{R_p}
 ||c_surf - c||_2 / |R|``, which keeps dark objects from training into a black fog
-(``train.surface_colour_weight``; 0 is the paper's loss, ``train=paper``). Optionally a
+(``train.surface_colour_weight``), and ``w_opacity * sum_{R_p} -log O / |R|``, which keeps
+thin parts from dying out early (``train.positive_opacity_weight``); both 0 are the paper's
+loss, ``train=paper``. Optionally a
 learnable SE(3) correction per training camera.
 
 The training itself is :mod:`objnerf.train.trainer`, the evaluation
@@ -52,7 +54,7 @@ def check_config(cfg: DictConfig) -> None:
                 "occupancy_update_every", "mlp_width"):
         if t[key] < 1:
             raise ConfigError(f"train.{key}", f"must be at least 1, got {t[key]}")
-    for key in ("depth_weight", "surface_colour_weight", "threads", "occupancy_update_every_step_until"):
+    for key in ("depth_weight", "surface_colour_weight", "positive_opacity_weight", "threads", "occupancy_update_every_step_until"):
         if t[key] < 0:
             raise ConfigError(f"train.{key}", f"must be at least 0, got {t[key]}")
     if t.samples_per_step is not None and t.samples_per_step < 1:

@@ -9,6 +9,8 @@ sums as means over the rays drawn.
 - :func:`depth_error`: ``|D_hat(r) - d_gt(r)|`` on those rays (``L_depth``);
 - :func:`surface_colour_error` (ours): the colour where the ray ends against the pixel colour,
   on positive rays, without the background and without pushing the opacity;
+- :func:`positive_opacity_error` (ours): ``-log O`` on positive rays, whose gradient does not
+  vanish where the field went empty;
 - :func:`total_loss`: their weighted sum over a batch, as the trainer takes it;
 - :func:`robust_ray_weights` (ours, ``train.robust_masks``): which rays the loss ignores
   because their mask label is probably wrong.
@@ -82,16 +84,39 @@ def surface_colour_error(surface_colour: torch.Tensor, target: torch.Tensor, pos
     return photometric_error(surface_colour, target) * positive
 
 
+def positive_opacity_error(opacity: torch.Tensor, positive: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Ours: ``-log(O(r) + eps)`` on positive rays, 0 elsewhere (R): the log-likelihood that a
+    ray the mask says hits the object does hit it.
+
+    Why: with ``sigma = exp(x)``, every term of the paper's loss reaches a raw density ``x``
+    through ``dO/dx``, which is about ``O`` itself where the field is nearly empty (``O = 1 -
+    exp(-sum sigma_i delta_i) ~ sum exp(x_i) delta_i``). Early in training the negative rays
+    (19 in 20 on the bluebell) empty the whole box within 30 steps; a bulky part comes back, but
+    a thin one, whose few positive rays are outnumbered by the negative rays between its stems,
+    stays at ``O ~ 1e-6`` for good: its gradient is a millionth of what it needs. Here
+    ``d(-log O)/dx ~ 1`` however empty the ray is, so the positive rays pull the density back
+    (``docs/design.md``, "The positive-opacity term", has the measurements). ``eps`` keeps the
+    term finite on a ray that marched no sample.
+
+    >>> error = positive_opacity_error(torch.tensor([1.0, 0.5, 0.5]), torch.tensor([True, True, False]))
+    >>> [round(e, 4) for e in error.tolist()]  # an opaque ray costs nothing, a negative ray adds nothing
+    [-0.0, 0.6931, 0.0]
+    """
+    return -torch.log(opacity + eps) * positive
+
+
 def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Tensor, background: torch.Tensor,
                true_distance: torch.Tensor | None, weights, batch_size: int,
                ray_weights: torch.Tensor | None = None, robust=None) -> torch.Tensor:
-    """``(sum_R ||e_rgb|| + w_depth sum_{R_d} |e_depth| + w_surf sum_{R_p} ||e_surf||) / batch_size``.
+    """``(sum_R ||e_rgb|| + w_depth sum_{R_d} |e_depth| + w_surf sum_{R_p} ||e_surf||
+    + w_opacity sum_{R_p} -log O) / batch_size``.
 
     ``out``: the rendered batch; ``positive``: which rays are positive (the rest negative);
     ``pixel_colour`` and ``background`` (R x 3): the targets of positive and negative rays;
     ``true_distance``: the true distance along each unit ray (z-depth / cos theta, 0 where
     unknown), or None without depth supervision; ``weights``: the ``train`` config
-    (``depth_weight``, ``depth_max_transmittance``, ``surface_colour_weight``).
+    (``depth_weight``, ``depth_max_transmittance``, ``surface_colour_weight``,
+    ``positive_opacity_weight``).
     ``batch_size``: the rays drawn, including any that missed the box. ``ray_weights`` (R):
     importance weights of a stratified draw (:func:`stratified_ray_weights`), every term of a
     ray multiplied by its weight; None for a uniform draw (all 1). ``robust``: the
@@ -102,6 +127,8 @@ def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Te
     per_ray = photometric_error(out.colour, target)
     if weights.surface_colour_weight > 0:
         per_ray = per_ray + weights.surface_colour_weight * surface_colour_error(out.surface_colour, pixel_colour, positive)
+    if weights.positive_opacity_weight > 0:
+        per_ray = per_ray + weights.positive_opacity_weight * positive_opacity_error(out.opacity, positive)
     if true_distance is not None:
         supervised = depth_supervised(positive, true_distance, out.final_transmittance, weights.depth_max_transmittance)
         per_ray = per_ray + weights.depth_weight * depth_error(out.depth, true_distance, supervised)

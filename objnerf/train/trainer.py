@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,6 +101,9 @@ class Trainer:
             # the optimiser step took 32 ms instead of 10 (a third of the step). Flushing them to
             # zero changes nothing that matters (they are below 1.2e-38).
             torch.set_flush_denormal(True)
+            # numpy notices the flag the first time it looks at a float type's limits, and says
+            # so in every run's log: it is ours, on purpose
+            warnings.filterwarnings("ignore", message="The value of the smallest subnormal", category=UserWarning)
         self.cfg, self.setup, self.device = cfg, setup, device
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)

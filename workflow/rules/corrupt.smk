@@ -8,6 +8,8 @@ rule poses:
         directory(RESULTS / "datasets" / "{scene}" / "poses_{poses}"),
     log:
         RESULTS / "logs" / "poses" / "{scene}" / "{poses}.log",
+    benchmark:
+        RESULTS / "benchmarks" / "poses" / "{scene}" / "{poses}.tsv"
     params:
         python=PYTHON,
         args=lambda wc, threads: quoted(study.poses_args(wc.poses, threads)),
@@ -28,6 +30,8 @@ rule masks:
         directory(RESULTS / "datasets" / "{scene}" / "poses_{poses}__masks_{masks}"),
     log:
         RESULTS / "logs" / "masks" / "{scene}" / "{poses}__{masks}.log",
+    benchmark:
+        RESULTS / "benchmarks" / "masks" / "{scene}" / "{poses}__{masks}.tsv"
     params:
         python=PYTHON,
         args=lambda wc: quoted(study.masks_args(wc.masks)),

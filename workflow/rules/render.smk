@@ -5,6 +5,8 @@ rule render:
         directory(RESULTS / "datasets" / "{scene}" / "render"),
     log:
         RESULTS / "logs" / "render" / "{scene}.log",
+    benchmark:
+        RESULTS / "benchmarks" / "render" / "{scene}.tsv"
     params:
         python=PYTHON,
         args=lambda wc: quoted(study.render_args(wc.scene, PROFILE, EXPERIMENTS)),

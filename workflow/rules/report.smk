@@ -7,6 +7,8 @@ rule aggregate:
         RESULTS / "metrics.csv",
     log:
         RESULTS / "logs" / "aggregate.log",
+    benchmark:
+        RESULTS / "benchmarks" / "aggregate.tsv"
     params:
         python=PYTHON,
         study=config["profile"],
@@ -36,6 +38,8 @@ rule report:
         qualitative_svg=RESULTS / "report" / "qualitative.svg",
     log:
         RESULTS / "logs" / "report.log",
+    benchmark:
+        RESULTS / "benchmarks" / "report.tsv"
     params:
         python=PYTHON,
         study=config["profile"],

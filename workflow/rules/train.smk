@@ -7,6 +7,8 @@ rule train:
         directory(RESULTS / "runs" / "{scene}" / "poses_{poses}__masks_{masks}" / "{split}" / "{run}"),
     log:
         RESULTS / "logs" / "train" / "{scene}" / "{poses}__{masks}" / "{split}" / "{run}.log",
+    benchmark:
+        RESULTS / "benchmarks" / "train" / "{scene}" / "{poses}__{masks}" / "{split}" / "{run}.tsv"
     params:
         python=PYTHON,
         args=lambda wc, threads: quoted(study.train_args(wc.split, wc.run, PROFILE, threads)),
