@@ -63,6 +63,12 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
             assert (results / "report" / name).with_suffix(".svg").read_text().lstrip().startswith("<?xml"), name
     table = (results / "report" / "table2.md").read_text()
     assert "0.5 ± 0.3" in table and "Segmenter" in table  # the paper's values beside ours
+    # every job's time and memory (benchmark:), one file per job of every rule
+    for stage, count in (("render", 2), ("poses", 1), ("masks", 1), ("train", len({row["run_dir"] for row in rows}))):
+        timings = list((results / "benchmarks" / stage).rglob("*.tsv"))
+        assert len(timings) >= count, stage
+        assert all(float(t.read_text().splitlines()[1].split("\t")[0]) > 0 for t in timings), stage
+    assert (results / "benchmarks" / "report.tsv").exists() and (results / "benchmarks" / "aggregate.tsv").exists()
     again = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}", "-n")
     assert "Nothing to be done" in again.stdout + again.stderr
 
