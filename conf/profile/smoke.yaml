@@ -4,8 +4,8 @@
 # objects; the full local study is profile=study. Sizes by measurement (README, "Choosing the
 # profiles' sizes"): 320x240 renders (structure from motion needs them; the bluebell's flowers
 # trained at 0.44 IoU at 320x240 and at 640x480 alike until train.positive_opacity_weight, 0.80
-# with it: docs/design.md), the small field at 1000 steps of 1024 rays, past the knee of the
-# quality-against-time curve.
+# with it: docs/design.md), the small field at 800 steps of 1024 rays, at the knee of the
+# quality-against-time curve of the cup and the bluebell.
 name: smoke
 render:
   width: 320
@@ -14,11 +14,11 @@ render:
   texture_size: 1024
 n_test: 5
 train:
-  steps: 1000
+  steps: 800
   rays_per_step: 1024
   samples_per_diagonal: 128
   occupancy_resolution: 16
-  checkpoint_every: 500
+  checkpoint_every: 400
   field:
     levels: 8
     log2_table_size: 14
