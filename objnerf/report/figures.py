@@ -230,7 +230,7 @@ def qualitative_figure(frame: pd.DataFrame, results: Path, path: Path) -> list[P
     if not panels:
         return placeholder(path, "Qualitative: the instance-noise runs have no previews or meshes")
     plt = pyplot()
-    fig, axes = plt.subplots(len(panels), 6, figsize=(12, 2.2 * len(panels)), squeeze=False)
+    fig, axes = plt.subplots(len(panels), 6, figsize=(12, 2.45 * len(panels) + 0.3), squeeze=False)  # room for titles
     for ax_row, (obj, ideal, noisy, shown) in zip(axes, panels):
         for half, (run, (_, images)) in enumerate(zip((ideal, noisy), shown)):
             quality = f"IoU {100 * run.iou:.1f} %, MAE {run.depth_mae_cm:.2f} cm"
