@@ -46,7 +46,7 @@ def sample_surface(mesh: TriMesh, n: int, seed: int) -> np.ndarray:
 
 def finely_divided(mesh: TriMesh, parts_of_diagonal: int = 60) -> TriMesh:
     """The same surface with no edge longer than its bounding box's diagonal / ``parts_of_diagonal``
-    (``trimesh.remesh.subdivide_to_size``): the nearest-centroid search of :func:`distance_to_mesh`
+    (``trimesh.remesh.subdivide_to_size``): the nearest-centroid search of :func:`distance_to_mesh_by_centroids`
     is exact only within about a triangle's size, and the true meshes have faces as large as a
     laptop's lid."""
     import trimesh
@@ -68,9 +68,44 @@ def keep_subnormals() -> None:
         sys.modules["torch"].set_flush_denormal(False)
 
 
-def distance_to_mesh(points: np.ndarray, mesh: TriMesh, neighbours: int = 16, most_neighbours: int = 1024) -> np.ndarray:
-    """Distance from each point to the mesh's surface: exact near the surface, an upper bound
-    within a known gap far from it.
+def finite_points(points) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if not np.isfinite(points).all():
+        raise ValueError("distance_to_mesh: the points must be finite")
+    return points
+
+
+def proper_triangles(mesh: TriMesh) -> np.ndarray:
+    """The mesh's triangles (F x 3 x 3) less the degenerate ones: those have no closest-point
+    formula (marching cubes makes a few), and their points lie on their neighbours' edges anyway."""
+    triangles = mesh.triangles()
+    return triangles[0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0],
+                                                   triangles[:, 2] - triangles[:, 0]), axis=1) > 1e-16]
+
+
+def distance_to_mesh(points: np.ndarray, mesh: TriMesh) -> np.ndarray:
+    """Exact distance from each point (P x 3) to the mesh's surface, through a bounding-volume
+    hierarchy in C++ (``objnerf/train/csrc/distance.cpp``): 10 to 20 times faster than
+    :func:`distance_to_mesh_by_centroids`, which runs where the fused kernels cannot be built, and
+    exact for far points too. Infinite for a mesh without proper triangles."""
+    from objnerf.train import fused
+
+    points = finite_points(points)
+    if not fused.available():
+        return distance_to_mesh_by_centroids(points, mesh)
+    triangles = proper_triangles(mesh)
+    if len(triangles) == 0:
+        return np.full(len(points), np.inf)
+    import torch
+
+    return fused.extension().point_mesh_distance(torch.from_numpy(points), torch.from_numpy(np.ascontiguousarray(triangles))).numpy()
+
+
+def distance_to_mesh_by_centroids(points: np.ndarray, mesh: TriMesh, neighbours: int = 16,
+                                  most_neighbours: int = 1024) -> np.ndarray:
+    """Distance from each point to the mesh's surface, in numpy: exact near the surface, an upper
+    bound within a known gap far from it. The reference of :func:`distance_to_mesh`'s fused
+    kernel, and what runs where it cannot be built.
 
     For each point, the exact distance ``d`` to the ``neighbours`` triangles with the nearest
     centroids. No other triangle can be nearer when ``d <= c_k - r_max`` (``c_k``: the farthest
@@ -81,14 +116,8 @@ def distance_to_mesh(points: np.ndarray, mesh: TriMesh, neighbours: int = 16, mo
     centimetres out, on the field's meshes): it keeps ``d``, which exceeds its true distance by
     less than ``d - (c_k - r_max)``.
     """
-    points = np.asarray(points, dtype=np.float64)
-    if not np.isfinite(points).all():
-        raise ValueError("distance_to_mesh: the points must be finite")
-    # degenerate faces (marching cubes makes a few) have no closest-point formula; their points
-    # lie on their neighbours' edges anyway
-    triangles = finely_divided(mesh).triangles()
-    triangles = triangles[0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0],
-                                                        triangles[:, 2] - triangles[:, 0]), axis=1) > 1e-16]
+    points = finite_points(points)
+    triangles = proper_triangles(finely_divided(mesh))
     if len(triangles) == 0:
         return np.full(len(points), np.inf)
     if len(triangles) <= neighbours:

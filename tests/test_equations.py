@@ -231,3 +231,53 @@ def test_run_diagnostics_against_hand_made_renders(tiny_dataset: Path, tmp_path:
     assert report["pixels_opacity_0.99_1"] == 4 and report["share_off_by_more_than_2cm"] == 0.25
     assert report["mae_cm_opacity_0.99_1"] == pytest.approx(5.0 / 4, rel=1e-4)
     assert report["mae_cm_of_the_rest"] == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_adam_matches_torch_optim_bitwise(fused: bool):
+    """objnerf's Adam against torch.optim.Adam (the reference it replaces): the same parameters
+    after steps with changing learning rates and a parameter without a gradient in one step, and a
+    state dict that each loads from the other."""
+    import torch.optim
+
+    from objnerf.train.optim import Adam
+
+    generator = torch.Generator().manual_seed(0)
+    start = [torch.randn(1000, 2, generator=generator), torch.randn(7, generator=generator)]
+    ours_params = [torch.nn.Parameter(t.clone()) for t in start]
+    reference_params = [torch.nn.Parameter(t.clone()) for t in start]
+    ours = Adam(ours_params, lr=1e-2, betas=(0.9, 0.99), eps=1e-15 if fused else 1e-9, fused=fused)
+    reference = torch.optim.Adam(reference_params, lr=1e-2, betas=(0.9, 0.99), eps=ours.eps, fused=fused)
+
+    def step(k: int) -> None:
+        grads = [torch.randn(t.shape, generator=generator) * 10.0 ** (k % 3 - 1) for t in start]
+        ours.zero_grad()
+        reference.zero_grad(set_to_none=True)
+        for i, (p, q) in enumerate(zip(ours_params, reference_params)):
+            if not (k == 1 and i == 1):  # the second parameter has no gradient in step 1
+                p.grad, q.grad = grads[i].clone(), grads[i].clone()
+        ours.lr = 1e-2 * 0.5 ** k
+        for group in reference.param_groups:
+            group["lr"] = 1e-2 * 0.5 ** k
+        ours.step()
+        reference.step()
+
+    for k in range(5):
+        step(k)
+    for p, q in zip(ours_params, reference_params):
+        assert torch.equal(p, q)
+    assert float(ours.state[1]["step"]) == 4.0  # skipped once
+    # checkpoints: ours into torch.optim and back, then more steps on both
+    reference.load_state_dict(ours.state_dict())
+    ours.load_state_dict(reference.state_dict())
+    for k in range(5, 8):
+        step(k)
+    for p, q in zip(ours_params, reference_params):
+        assert torch.equal(p, q)
+    first = Adam([torch.nn.Parameter(torch.zeros(1))], lr=0.1, betas=(0.9, 0.99), eps=1e-15, fused=fused)
+    first.params[0].grad = torch.tensor([2.0])
+    first.step()
+    assert first.params[0].item() == pytest.approx(-0.1, rel=1e-6)  # the docstring's worked example
+    with pytest.raises(ValueError, match="shape"):
+        Adam([torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(7))], lr=0.1, betas=(0.9, 0.99),
+             eps=1e-15, fused=fused).load_state_dict(ours.state_dict())

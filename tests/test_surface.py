@@ -12,7 +12,9 @@ import trimesh
 from objnerf.dataset import Intrinsics
 from objnerf.geometry import look_at
 from objnerf.mesh import TriMesh, point_triangle_distance
-from objnerf.surface import distance_to_mesh, fscore, observed, sample_surface, surface_metrics
+from objnerf.surface import (distance_to_mesh, distance_to_mesh_by_centroids, fscore, observed, sample_surface,
+                             surface_metrics)
+from objnerf.train import fused
 from objnerf.train.extract import density_level, extract_mesh
 
 THRESHOLDS = {"fscore_5mm": 0.005, "fscore_1cm": 0.01}
@@ -32,15 +34,33 @@ def everything(points):
     return np.ones(len(points), dtype=bool)
 
 
-def test_distance_to_mesh_is_the_brute_force_distance():
+@pytest.mark.parametrize("distance", [distance_to_mesh, distance_to_mesh_by_centroids], ids=["bvh", "centroids"])
+def test_distance_to_mesh_is_the_brute_force_distance(distance):
     """Points near and far from a fine sphere and a coarse box (large triangles, so that the
-    nearest centroids are often not the nearest triangles): the same as every triangle tried."""
+    nearest centroids are often not the nearest triangles): the same as every triangle tried,
+    by the fused kernel's hierarchy and by the numpy reference's centroid search."""
+    assert fused.available(), fused.build_error  # else distance_to_mesh would be the reference again
     rng = np.random.default_rng(0)
     for mesh in (sphere(0.05, subdivisions=3), box(0.1)):
         points = np.concatenate([sample_surface(mesh, 300, 1) + rng.normal(0, 0.003, (300, 3)),
                                  rng.uniform(-0.3, 0.3, (200, 3))])
-        np.testing.assert_allclose(distance_to_mesh(points, mesh), point_triangle_distance(points, mesh.triangles()),
+        np.testing.assert_allclose(distance(points, mesh), point_triangle_distance(points, mesh.triangles()),
                                    rtol=0, atol=1e-12)
+
+
+def test_bvh_distance_is_exact_for_floaters_on_a_fine_mesh():
+    """A marching-cubes-like mesh (20 k small triangles) and points up to a metre away, where the
+    centroid search gives up at 1024 neighbours and keeps an upper bound: the hierarchy still
+    gives the brute-force distance, and never more than the reference's bound."""
+    mesh = sphere(0.05, subdivisions=6)
+    rng = np.random.default_rng(1)
+    directions = rng.normal(size=(300, 3))
+    points = directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(0.0, 1.0, (300, 1))
+    exact = point_triangle_distance(points, mesh.triangles())
+    by_hierarchy = distance_to_mesh(points, mesh)
+    np.testing.assert_allclose(by_hierarchy, exact, rtol=0, atol=1e-12)
+    assert (by_hierarchy <= distance_to_mesh_by_centroids(points, mesh) + 1e-12).all()
+    assert len(mesh.faces) > 1024 * 8  # so that the centroid search can run out of neighbours
 
 
 def test_a_surface_against_itself_scores_zero():

@@ -1,15 +1,17 @@
-"""The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``) and the ray marcher
-(``csrc/marching.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in
-``build/torch_extensions/KEY`` (``make`` builds them at install time; a missing build is compiled
-on first use, about a minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
+"""The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
+(``csrc/marching.cpp``) and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``),
+compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
+(``make`` builds them at install time; a missing build is compiled on first use, about a
+minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
 set (the build uses ``-march=native``), the compiler, the flags, torch and the sources. So on a
 cluster of mixed nodes each kind of CPU gets its own build, and no node loads one made for
 instructions it lacks.
 
 :class:`HashGridFused` has the same parameters and outputs as
 :class:`~objnerf.train.encoding.HashGridReference` and is used automatically for float32 CPU
-tensors; ``render.march_rays`` uses the marcher the same way. On CUDA, or if the extension
-cannot be built, the plain PyTorch references run instead.
+tensors; ``render.march_rays`` uses the marcher the same way, ``surface.distance_to_mesh`` the
+distance. On CUDA, or if the extension cannot be built, the plain PyTorch (and numpy)
+references run instead.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "module.cpp")]
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does

@@ -29,6 +29,7 @@ from objnerf.train.allocator import reuse_freed_memory
 from objnerf.train.data import PixelPool, build_pool
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.field import ObjectField
+from objnerf.train.optim import Adam
 from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb, world_rays
 from objnerf.train.render import OccupancyGrid, render_rays
 
@@ -116,10 +117,10 @@ class Trainer:
         self.grid = OccupancyGrid(self.field.aabb, cfg.train.occupancy_resolution, setup.step,
                                   decay=cfg.train.occupancy_decay, threshold_opacity=cfg.train.occupancy_threshold).to(device)
         # fused Adam: one pass over the 16.7 M table entries instead of several (6x faster here)
-        self.field_optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
-                                                betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps)
-        self.pose_optimizer = torch.optim.Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start,
-                                               betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
+        self.field_optimizer = Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
+                                    betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps)
+        self.pose_optimizer = Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start, fused=False,
+                                   betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
         self.pool = setup.pool.to(device)
         self.positive_rays = self.pool.positive.nonzero(as_tuple=True)[0]
         self.negative_rays = (~self.pool.positive).nonzero(as_tuple=True)[0]
@@ -134,11 +135,9 @@ class Trainer:
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
         progress = self.step_index / max(1, self.cfg.train.steps)
-        for group in self.field_optimizer.param_groups:
-            group["lr"] = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
+        self.field_optimizer.lr = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
         start, end = self.cfg.train.extrinsics_lr_start, self.cfg.train.extrinsics_lr_end
-        for group in self.pose_optimizer.param_groups:
-            group["lr"] = start * (end / start) ** progress  # the paper: exponential decay
+        self.pose_optimizer.lr = start * (end / start) ** progress  # the paper: exponential decay
 
     # -- one step ---------------------------------------------------------------------
     def train_step(self) -> tuple[float, int]:
@@ -188,8 +187,8 @@ class Trainer:
                                  ray_weights=None if ray_weights is None else of_hits(ray_weights),
                                  robust=cfg.robust if self.robust_now() else None)
         self.set_learning_rates()
-        self.field_optimizer.zero_grad(set_to_none=True)
-        self.pose_optimizer.zero_grad(set_to_none=True)
+        self.field_optimizer.zero_grad()
+        self.pose_optimizer.zero_grad()
         loss.backward()
         self.field_optimizer.step()
         if cfg.optimize_extrinsics:

@@ -10,9 +10,11 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution);
+torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP)");
   m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP)");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
+  m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }

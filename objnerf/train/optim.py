@@ -1,0 +1,104 @@
+"""Adam (Kingma and Ba, 2015) as ``torch.optim.Adam`` computes it, without ``torch.optim``.
+
+Why not ``torch.optim.Adam`` itself: its constructor imports ``torch._dynamo``, about a second
+of every run's start (docs/performance.md, "Per-run overhead in short runs"), which a study of
+hundreds of short runs pays hundreds of times. The arithmetic here is PyTorch's own, op for op,
+so trained fields are bitwise the same (``tests/test_equations.py`` steps both side by side), and
+the state dict has ``torch.optim.Adam``'s layout, so checkpoints load into either.
+
+For a parameter ``p`` with gradient ``g`` at step ``t`` (1, 2, ...):
+
+    m = beta1 m + (1 - beta1) g           v = beta2 v + (1 - beta2) g^2
+    p = p - lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
+
+Worked example: one step from ``m = v = 0`` with ``g = 2``, ``lr = 0.1`` and a tiny ``eps`` moves
+``p`` by ``-0.1 * 2 / sqrt(4) = -0.1``: Adam's first step is ``lr`` times the gradient's sign.
+
+``fused=True`` runs PyTorch's fused kernel (``torch._fused_adam_``: one pass over each tensor,
+6 times faster than the step below on the hash tables); ``fused=False`` runs the single-tensor
+step of ``torch.optim.Adam`` on the CPU (``foreach`` off), as the pose corrections always have.
+Parameters without a gradient in a step are skipped, and their state is made the first time they
+have one, as in ``torch.optim``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class Adam:
+    def __init__(self, params, lr: float, betas: tuple[float, float], eps: float, fused: bool):
+        self.params = list(params)
+        if not self.params:
+            raise ValueError("Adam: no parameters to optimise")
+        self.lr, self.betas, self.eps, self.fused = float(lr), (float(betas[0]), float(betas[1])), float(eps), fused
+        self.state: dict[int, dict[str, torch.Tensor]] = {}  # parameter index -> step, exp_avg, exp_avg_sq
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def _state(self, index: int) -> dict[str, torch.Tensor]:
+        if index not in self.state:
+            p = self.params[index]
+            # torch.optim keeps the fused kernel's step on the parameter's device, the other on the CPU
+            step = torch.zeros((), dtype=torch.float32, device=p.device if self.fused else "cpu")
+            self.state[index] = {"step": step, "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                                 "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format)}
+        return self.state[index]
+
+    @torch.no_grad()
+    def step(self) -> None:
+        indices = [i for i, p in enumerate(self.params) if p.grad is not None]
+        if not indices:
+            return
+        states = [self._state(i) for i in indices]
+        if self.fused:
+            self._fused_step([self.params[i] for i in indices], states)
+        else:
+            for i, state in zip(indices, states):
+                self._single_step(self.params[i], state)
+
+    def _fused_step(self, params: list[torch.Tensor], states: list[dict[str, torch.Tensor]]) -> None:
+        steps = [s["step"] for s in states]
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = self.betas
+        torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
+                           [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=self.lr,
+                           beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, maximize=False,
+                           grad_scale=None, found_inf=None)
+
+    def _single_step(self, param: torch.Tensor, state: dict[str, torch.Tensor]) -> None:
+        beta1, beta2 = self.betas
+        grad, exp_avg, exp_avg_sq = param.grad, state["exp_avg"], state["exp_avg_sq"]
+        state["step"] += 1
+        exp_avg.lerp_(grad, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        step = state["step"].item()
+        step_size = self.lr / (1 - beta1**step)
+        denom = (exp_avg_sq.sqrt() / (1 - beta2**step) ** 0.5).add_(self.eps)
+        param.addcdiv_(exp_avg, denom, value=-step_size)
+
+    # -- checkpoints: torch.optim.Adam's layout ----------------------------------------
+    def state_dict(self) -> dict:
+        group = {"lr": self.lr, "betas": self.betas, "eps": self.eps, "weight_decay": 0.0, "amsgrad": False,
+                 "maximize": False, "foreach": None, "capturable": False, "differentiable": False,
+                 "fused": self.fused, "decoupled_weight_decay": False, "params": list(range(len(self.params)))}
+        return {"state": {i: dict(s) for i, s in sorted(self.state.items())}, "param_groups": [group]}
+
+    def load_state_dict(self, saved: dict) -> None:
+        groups = saved.get("param_groups", [])
+        if len(groups) != 1 or len(groups[0].get("params", [])) != len(self.params):
+            raise ValueError(f"Adam: the saved state is for {sum(len(g.get('params', [])) for g in groups)} parameters "
+                             f"in {len(groups)} groups, this optimiser has {len(self.params)} in one")
+        state = {}
+        for index, entry in saved["state"].items():
+            p = self.params[int(index)]
+            if entry["exp_avg"].shape != p.shape:
+                raise ValueError(f"Adam: saved moments of shape {tuple(entry['exp_avg'].shape)} for a parameter "
+                                 f"of shape {tuple(p.shape)}")
+            state[int(index)] = {
+                "step": entry["step"].to(dtype=torch.float32, device=p.device if self.fused else "cpu").clone(),
+                "exp_avg": entry["exp_avg"].to(p).clone(), "exp_avg_sq": entry["exp_avg_sq"].to(p).clone()}
+        self.state = state
+        self.lr = float(groups[0]["lr"])
