@@ -21,7 +21,6 @@ against one of radius r + 1 cm scores 1 cm both ways (``tests/test_surface.py``)
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from objnerf.geometry import project
 from objnerf.mesh import TriMesh, _closest_on_triangles, point_triangle_distance
@@ -122,6 +121,8 @@ def distance_to_mesh_by_centroids(points: np.ndarray, mesh: TriMesh, neighbours:
         return np.full(len(points), np.inf)
     if len(triangles) <= neighbours:
         return point_triangle_distance(points, triangles)
+    from scipy.spatial import cKDTree  # imported here: 0.8 s that the fused path does not need
+
     centroids = triangles.mean(axis=1)
     r_max = float(np.linalg.norm(triangles - centroids[:, None], axis=2).max())
     keep_subnormals()

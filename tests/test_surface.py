@@ -15,7 +15,7 @@ from objnerf.mesh import TriMesh, point_triangle_distance
 from objnerf.surface import (distance_to_mesh, distance_to_mesh_by_centroids, fscore, observed, sample_surface,
                              surface_metrics)
 from objnerf.train import fused
-from objnerf.train.extract import density_level, extract_mesh
+from objnerf.train.extract import density_grid, density_level, extract_mesh
 
 THRESHOLDS = {"fscore_5mm": 0.005, "fscore_1cm": 0.01}
 
@@ -141,6 +141,36 @@ class AnalyticBall:
 class EveryCellOccupied:
     def is_occupied(self, positions: torch.Tensor) -> torch.Tensor:
         return torch.ones(len(positions), dtype=torch.bool)
+
+
+class HalfOccupied:
+    """An occupancy grid whose cells at x >= 1 cm are empty."""
+
+    def is_occupied(self, positions: torch.Tensor) -> torch.Tensor:
+        return positions[:, 0] < 0.01
+
+
+class CountingBall(AnalyticBall):
+    def __init__(self):
+        super().__init__()
+        self.points_asked = 0
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        self.points_asked += len(positions)
+        return super().density(positions)
+
+
+def test_density_grid_is_zero_in_empty_cells_and_asks_the_field_only_for_the_others():
+    ball = CountingBall()
+    values, origin, cell = density_grid(ball, HalfOccupied(), 40, chunk=10000)
+    index = np.stack(np.meshgrid(*[np.arange(n) for n in values.shape], indexing="ij"), axis=-1)
+    corners = torch.from_numpy(origin + cell * index).float().reshape(-1, 3)
+    occupied = HalfOccupied().is_occupied(corners).numpy().reshape(values.shape)
+    expected = AnalyticBall().density(corners).numpy().reshape(values.shape)
+    assert 0.2 < occupied.mean() < 0.8
+    np.testing.assert_allclose(values[occupied], expected[occupied], rtol=1e-6)
+    assert (values[~occupied] == 0).all()
+    assert ball.points_asked == occupied.sum()
 
 
 def test_extracted_surface_of_a_closed_form_ball():

@@ -45,10 +45,14 @@ def density_grid(field: ObjectField, grid: OccupancyGrid, resolution: int, chunk
     values = []
     for start in range(0, len(positions), chunk):
         part = positions[start:start + chunk].to(device)
-        sigma = field.density(part) * grid.is_occupied(part)
+        # only the occupied corners go through the field: most of the box is empty
+        rows = grid.is_occupied(part).nonzero(as_tuple=True)[0]
+        sigma = torch.zeros(len(part), device=device)
+        if len(rows):
+            sigma[rows] = field.density(part.index_select(0, rows)).float()
         # exp overflows to inf where the raw density is large; marching cubes interpolates
         # between corner values, and an infinite one would put a vertex at NaN
-        values.append(torch.nan_to_num(sigma.float(), nan=0.0, posinf=1e30).clamp(max=1e30).cpu())
+        values.append(torch.nan_to_num(sigma, nan=0.0, posinf=1e30).clamp(max=1e30).cpu())
     return torch.cat(values).numpy().reshape(*counts), lower, cell
 
 
