@@ -17,11 +17,14 @@ views at ``ttq_width`` x ``ttq_height``, 10 test views), then:
    cancels; medians of samples through the field (forward and backward) per second of whole
    steps. ``mlp_bfloat16_speedup`` is the default over its float32-MLP twin (null without AMX).
    ``grid_update_s``: one occupancy-grid refresh with each path.
-3. **Encoding** (``encoding_points_per_s``): the hash encoding's forward and backward on 262144
+3. **Evaluation** of the trained field at the default ``eval.mesh`` settings: marching cubes
+   (``mesh_extraction_s``) and the surface metrics with the fused distances and the numpy
+   reference's (``surface_metrics_s``, one run each; ``surface_chamfer_cm`` from each).
+4. **Encoding** (``encoding_points_per_s``): the hash encoding's forward and backward on 262144
    random points, median of 5 repeats.
 
 ``quick=true`` (a smoke check): a 160 x 120 cup with 20 views, a 40-step schedule, 3 steps of
-each path, no time to quality.
+each path, no time to quality, a 64-cell mesh scored on 2000 points.
 """
 
 from __future__ import annotations
@@ -74,9 +77,9 @@ def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) ->
     return out
 
 
-def train_config(data: Path, steps: int) -> DictConfig:
+def train_config(data: Path, steps: int, *overrides: str) -> DictConfig:
     return compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={steps}",
-                             "eval.previews=0"])
+                             "eval.previews=0", *overrides])
 
 
 def evaluate_now(cfg: DictConfig, trainer) -> dict:
@@ -162,6 +165,30 @@ def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
             "bfloat16": median["default"] / median["default_float32_mlp"] if "default_float32_mlp" in median else None}
 
 
+def surface_metrics_seconds(cfg: DictConfig, trainer) -> dict:
+    """What evaluation spends on the trained field's mesh, at the default ``eval.mesh`` settings:
+    marching cubes on the density grid (``mesh_extraction_s``), then the surface metrics
+    (``surface_metrics_s``) with the fused kernel's distances and with the numpy reference's,
+    and the chamfer distance each gives (they must agree)."""
+    from objnerf import surface
+    from objnerf.mesh import read_ply
+    from objnerf.train.evaluate import FSCORE_THRESHOLDS_M, seen_by_training_views
+    from objnerf.train.extract import density_level, extract_mesh
+
+    settings, setup = cfg.eval.mesh, trainer.setup
+    start = time.perf_counter()
+    mesh = extract_mesh(trainer.field, trainer.grid, settings.resolution, density_level(settings.level_opacity, setup.step))
+    result = {"mesh_extraction_s": time.perf_counter() - start, "mesh_faces": len(mesh.faces),
+              "surface_metrics_s": {}, "surface_chamfer_cm": {}}
+    truth, seen = read_ply(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m)
+    for label, distance in (("default", surface.distance_to_mesh), ("reference", surface.distance_to_mesh_by_centroids)):
+        start = time.perf_counter()
+        metrics = surface.surface_metrics(mesh, truth, seen, settings.samples, cfg.seed, FSCORE_THRESHOLDS_M, distance)
+        result["surface_metrics_s"][label] = time.perf_counter() - start
+        result["surface_chamfer_cm"][label] = metrics["chamfer_cm"]
+    return result
+
+
 def encoding_throughput(implementation: str, repeats: int) -> float:
     """Points/s of the hash encoding's forward + backward, built from the composed default
     config (``conf/train/default.yaml``: the paper's Table I)."""
@@ -199,6 +226,9 @@ def run(cfg: DictConfig) -> dict:
     else:
         raise SystemExit("bench: time the default batch's schedule too (train.samples_per_step is set)")
     result["final_metrics"] = evaluate_now(train_config(data, steps), trainer)
+    print("evaluation: mesh and surface metrics", flush=True)
+    small_mesh = ["eval.mesh.resolution=64", "eval.mesh.samples=2000"] if quick else []
+    result.update(surface_metrics_seconds(train_config(data, steps, *small_mesh), trainer))
     print("steady state: the paths alternating", flush=True)
     steady = steady_state(trainer, 3 if quick else 10, 2 if quick else 5)
     result["steady_state_from_step"] = steps
@@ -211,6 +241,7 @@ def run(cfg: DictConfig) -> dict:
                                        for implementation, label in (("auto", "default"), ("reference", "reference"))}
     result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
                         for k in ("encoding_points_per_s", "train_samples_per_s")}
+    result["ratios"]["surface_metrics_s"] = result["surface_metrics_s"]["reference"] / result["surface_metrics_s"]["default"]
     return result
 
 
@@ -221,6 +252,9 @@ def table(result: dict) -> str:
         rows.append(f"| {key} | {d:,.0f} | {r:,.0f} | {d / r:.1f}x |")
     d, r = result["grid_update_s"]["default"], result["grid_update_s"]["reference"]
     rows.append(f"| grid_update_s (not in the step) | {d:.3f} | {r:.3f} | {r / d:.1f}x |")
+    d, r = result["surface_metrics_s"]["default"], result["surface_metrics_s"]["reference"]
+    rows.append(f"| surface_metrics_s ({result['mesh_faces']:,} faces) | {d:.2f} | {r:.2f} | {r / d:.1f}x |")
+    rows.append(f"| mesh_extraction_s | {result['mesh_extraction_s']:.2f} | | |")
     speedup = result["mlp_bfloat16_speedup"]
     rows.append(f"| mlp_bfloat16_speedup (same trainer, alternating) | {'n/a' if speedup is None else f'{speedup:.2f}x'} | | |")
     ttq = result["time_to_quality_s"]

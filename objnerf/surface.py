@@ -172,18 +172,21 @@ def fscore(precision: float, recall: float) -> float:
 
 
 def surface_metrics(reconstruction: TriMesh, truth: TriMesh, truth_seen, n: int, seed: int,
-                    thresholds_m: dict[str, float]) -> dict[str, float]:
+                    thresholds_m: dict[str, float], distance=None) -> dict[str, float]:
     """The module's metrics, in cm. ``truth_seen(points) -> bool mask`` crops the truth to its
     observed part (:func:`observed`); ``thresholds_m``: F-score name -> distance, e.g.
-    ``{"fscore_5mm": 0.005}``. An empty reconstruction scores infinite distances and F = 0."""
+    ``{"fscore_5mm": 0.005}``; ``distance(points, mesh)``: :func:`distance_to_mesh` unless given
+    (the bench times its reference too). An empty reconstruction scores infinite distances and
+    F = 0."""
+    distance = distance or distance_to_mesh
     recon_points = sample_surface(reconstruction, n, seed)
     truth_points = sample_surface(truth, n, seed + 1)
     truth_points = truth_points[truth_seen(truth_points)]
     if len(recon_points) == 0 or len(truth_points) == 0:
         return {"accuracy_cm": float("inf"), "completeness_cm": float("inf"), "chamfer_cm": float("inf"),
                 **{name: 0.0 for name in thresholds_m}, "observed_fraction": 0.0 if len(truth_points) == 0 else 1.0}
-    to_truth = distance_to_mesh(recon_points, truth)
-    to_recon = distance_to_mesh(truth_points, reconstruction)
+    to_truth = distance(recon_points, truth)
+    to_recon = distance(truth_points, reconstruction)
     accuracy, completeness = 100 * float(to_truth.mean()), 100 * float(to_recon.mean())
     result = {"accuracy_cm": accuracy, "completeness_cm": completeness, "chamfer_cm": 0.5 * (accuracy + completeness)}
     for name, tau in thresholds_m.items():

@@ -519,8 +519,10 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
     result = run_stage("objnerf.bench", f"out={out}", "quick=true")
     assert result.returncode == 0, result.stderr[-3000:]
     bench = json.loads(out.read_text())
-    for key in ("encoding_points_per_s", "train_samples_per_s", "train_rays_per_s", "grid_update_s"):
+    for key in ("encoding_points_per_s", "train_samples_per_s", "train_rays_per_s", "grid_update_s", "surface_metrics_s"):
         assert set(bench[key]) == {"default", "reference"} and all(v > 0 for v in bench[key].values()), key
+    if bench["mesh_faces"]:  # the two distances score the 40-step field's mesh alike
+        assert bench["surface_chamfer_cm"]["default"] == pytest.approx(bench["surface_chamfer_cm"]["reference"], rel=1e-6)
     assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
     assert "| train_samples_per_s |" in result.stdout
     from objnerf.train.field import fused_kernels_here
