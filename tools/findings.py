@@ -113,7 +113,10 @@ def main(path: str) -> None:
           f"{both.chamfer_cm.corr(both.depth_mae_cm, method='spearman'):.2f}; of chamfer and IoU: "
           f"{both.chamfer_cm.corr(both.iou, method='spearman'):.2f}")
     for experiment, rows in both.groupby("experiment"):
-        print(f"  {experiment}: chamfer {mean(rows, 'chamfer_cm')} cm, depth MAE {mean(rows, 'depth_mae_cm')} cm, "
+        # an empty mesh scores an infinite chamfer: last in the ranks, left out of the mean
+        meshed = rows[rows.chamfer_cm < float("inf")]
+        empty = f" ({len(rows) - len(meshed)} empty meshes left out)" if len(meshed) < len(rows) else ""
+        print(f"  {experiment}: chamfer {mean(meshed, 'chamfer_cm')} cm{empty}, depth MAE {mean(rows, 'depth_mae_cm')} cm, "
               f"Spearman {rows.chamfer_cm.corr(rows.depth_mae_cm, method='spearman'):.2f}")
 
 
