@@ -49,9 +49,10 @@ def test_distance_to_mesh_is_the_brute_force_distance(distance):
 
 
 def test_bvh_distance_is_exact_for_floaters_on_a_fine_mesh():
-    """A marching-cubes-like mesh (20 k small triangles) and points up to a metre away, where the
-    centroid search gives up at 1024 neighbours and keeps an upper bound: the hierarchy still
-    gives the brute-force distance, and never more than the reference's bound."""
+    """A finely divided sphere (82 k small triangles, as marching cubes makes) and points up to a
+    metre away, where the centroid search gives up at 1024 neighbours and keeps an upper bound:
+    the hierarchy still gives the brute-force distance, and never more than the reference's
+    bound."""
     mesh = sphere(0.05, subdivisions=6)
     rng = np.random.default_rng(1)
     directions = rng.normal(size=(300, 3))

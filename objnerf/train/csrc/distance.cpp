@@ -11,7 +11,8 @@
 // The point-to-triangle distance is Ericson's closest-point test (Real-Time Collision
 // Detection, 5.1.5) with the same arithmetic and the same order of regions as the numpy
 // reference objnerf.mesh._closest_on_triangles (corners before edges before the face), so the
-// two agree to the last bit on the same triangles (tests/test_surface.py).
+// two agree to rounding on the same triangles (within 1e-12 m in tests/test_surface.py; a node
+// pruned by its box can hide a triangle that ties the best one to the last bit).
 #include <torch/extension.h>
 
 #include <algorithm>
