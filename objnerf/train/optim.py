@@ -102,3 +102,92 @@ class Adam:
                 "exp_avg": entry["exp_avg"].to(p).clone(), "exp_avg_sq": entry["exp_avg_sq"].to(p).clone()}
         self.state = state
         self.lr = float(groups[0]["lr"])
+
+
+class LazyAdam:
+    """tiny-cuda-nn's Adam for the hash tables (Instant-NGP's optimiser): a table value takes an
+    Adam step only in the steps where its gradient is not zero, with its own step count ``t`` for
+    the bias corrections; values no sample touched keep their parameter and moments. Dense Adam
+    instead decays every moment and moves every value each step, touched or not.
+
+    For a value with gradient ``g != 0`` (``t`` is its own count, 1 the first time it is touched):
+
+        m = beta1 m + (1 - beta1) g           v = beta2 v + ((1 - beta2) g) g
+        p = p - (lr / (1 - beta1^t)) m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
+
+    Worked example: a value touched in steps 1 and 5 only has ``t = 2`` after step 5, and its
+    ``m`` and ``v`` are untouched by steps 2 to 4 (dense Adam would have shrunk them by
+    ``beta1^3`` and ``beta2^3`` and moved ``p`` three more times).
+
+    Two implementations of the same arithmetic, in the same order of float operations:
+    :meth:`reference_step` in plain PyTorch over a dense ``param.grad`` (any device), and, when a
+    :class:`~objnerf.train.fused.KeptTableGradient` is given and a fused backward has filled it,
+    the C++ step over the cache lines that backward touched (``csrc/hashgrid.cpp``). The state
+    (``exp_avg``, ``exp_avg_sq``, int32 ``step`` per value) is shared, so the bench can alternate
+    the two on one trainer.
+    """
+
+    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float], eps: float, kept_gradient=None):
+        self.param, self.kept_gradient = param, kept_gradient
+        self.lr, self.betas, self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
+        self.steps_taken = 0  # calls of step() that had a gradient; no value's t exceeds it
+        self.state = {"step": torch.zeros_like(param, dtype=torch.int32), "exp_avg": torch.zeros_like(param),
+                      "exp_avg_sq": torch.zeros_like(param)}
+
+    def zero_grad(self) -> None:
+        self.param.grad = None  # the kept gradient is cleared by the step itself
+
+    def bias_tables(self, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` for ``t = 0 .. steps`` (float64 math,
+        float32 values; entry 0 is never used)."""
+        t = torch.arange(steps + 1, dtype=torch.float64).clamp(min=1)
+        beta1, beta2 = self.betas
+        return (self.lr / (1 - beta1**t)).float(), torch.sqrt(1 - beta2**t).float()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        kept = self.kept_gradient
+        fused_pending = kept is not None and kept.pending
+        if fused_pending and self.param.grad is not None:
+            raise RuntimeError("LazyAdam: the tables have both a kept (fused) gradient and a dense .grad in one step")
+        if not fused_pending and self.param.grad is None:
+            return
+        self.steps_taken += 1
+        step_size, bias2_sqrt = self.bias_tables(self.steps_taken)
+        if fused_pending:
+            from objnerf.train import fused
+
+            s = self.state
+            fused.extension().lazy_adam_step(self.param.data, kept.grad, kept.line_marks, s["exp_avg"], s["exp_avg_sq"],
+                                             s["step"], step_size, bias2_sqrt, self.betas[0], self.betas[1], self.eps)
+            kept.pending = False
+        else:
+            self.reference_step(self.param.grad, step_size.to(self.param.device), bias2_sqrt.to(self.param.device))
+
+    def reference_step(self, grad: torch.Tensor, step_size: torch.Tensor, bias2_sqrt: torch.Tensor) -> None:
+        """The plain PyTorch step (the C++ step's twin): every value with ``grad != 0``."""
+        beta1, beta2 = self.betas
+        s, p = self.state, self.param.data
+        touched = grad != 0
+        t = torch.where(touched, s["step"] + 1, s["step"])
+        m = torch.where(touched, s["exp_avg"] * beta1 + grad * (1 - beta1), s["exp_avg"])
+        v = torch.where(touched, s["exp_avg_sq"] * beta2 + (grad * (1 - beta2)) * grad, s["exp_avg_sq"])
+        t_long = t.long()
+        denom = torch.sqrt(v) / bias2_sqrt[t_long] + self.eps
+        p.copy_(torch.where(touched, p - (step_size[t_long] * m) / denom, p))
+        s["step"], s["exp_avg"], s["exp_avg_sq"] = t, m, v
+
+    # -- checkpoints ------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"lr": self.lr, "betas": self.betas, "eps": self.eps, "steps_taken": self.steps_taken,
+                "state": {k: v.clone() for k, v in self.state.items()}}
+
+    def load_state_dict(self, saved: dict) -> None:
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            if saved["state"][key].shape != self.param.shape:
+                raise ValueError(f"LazyAdam: saved {key} of shape {tuple(saved['state'][key].shape)} for tables of shape "
+                                 f"{tuple(self.param.shape)}")
+        self.state = {"step": saved["state"]["step"].to(device=self.param.device, dtype=torch.int32).clone(),
+                      "exp_avg": saved["state"]["exp_avg"].to(self.param).clone(),
+                      "exp_avg_sq": saved["state"]["exp_avg_sq"].to(self.param).clone()}
+        self.lr, self.steps_taken = float(saved["lr"]), int(saved["steps_taken"])
