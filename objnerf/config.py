@@ -231,7 +231,6 @@ class TrainSettings:
     lr_end_fraction: float = MISSING
     adam_betas: list[float] = MISSING
     adam_eps: float = MISSING
-    table_adam: str = MISSING  # lazy (tiny-cuda-nn's: untouched table values skip the step) | dense
     extrinsics_adam_betas: list[float] = MISSING
     extrinsics_adam_eps: float = MISSING
     depth_max_transmittance: float = MISSING

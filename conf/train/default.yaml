@@ -31,10 +31,6 @@ lr: 0.01                 # Instant-NGP
 lr_end_fraction: 0.1     # ours: the field's learning rate decays exponentially to this fraction of lr
 adam_betas: [0.9, 0.99]  # Instant-NGP
 adam_eps: 1.0e-15        # Instant-NGP
-# lazy: Instant-NGP's (tiny-cuda-nn's) Adam for the hash tables: a table value steps only when its
-# gradient is not zero, with its own step count (objnerf/train/optim.py, LazyAdam); with the fused
-# kernels the step visits only the cache lines the backward touched. dense: every value every step.
-table_adam: lazy
 extrinsics_lr_start: 3.3e-4   # the paper, decayed exponentially ...
 extrinsics_lr_end: 1.0e-5     # ... to this
 extrinsics_adam_betas: [0.9, 0.99]   # the paper

@@ -100,31 +100,12 @@ class Precomputed:
         self.features = features
 
 
-class KeptTableGradient:
-    """The tables' gradient kept between steps for the lazy Adam step
-    (:class:`~objnerf.train.optim.LazyAdam`): the backward adds into ``grad`` and marks the
-    64-byte lines it touched (``line_marks``, one byte per 16 values); the Adam step updates
-    only the marked lines and leaves ``grad`` zero again. So no step zeroes or reads the whole
-    67 MB gradient: a late step of the bench's cup touches 44 % of the lines (docs/performance.md).
-    While one is attached to :class:`HashGridFused`, the tables get no ``.grad`` from it."""
-
-    LINE = 16  # float32 values in a 64-byte cache line (csrc/hashgrid.cpp)
-
-    def __init__(self, tables: torch.Tensor):
-        if tables.numel() % self.LINE or (tables.shape[1] * tables.shape[2]) % self.LINE:
-            raise ValueError(f"lazy Adam: each level's table ({tables.shape[1]} x {tables.shape[2]} values) must fill "
-                             f"whole 64-byte lines")
-        self.grad = torch.zeros_like(tables)
-        self.line_marks = torch.zeros(tables.numel() // self.LINE, dtype=torch.uint8)
-        self.pending = False  # a backward has added to grad since the last step
-
-
 class _HashGridFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points, tables, resolutions, dense, precomputed, kept_gradient):
+    def forward(ctx, points, tables, resolutions, dense, precomputed):
         points = points.contiguous()
         ctx.save_for_backward(points, tables)
-        ctx.resolutions, ctx.dense, ctx.kept_gradient = resolutions, dense, kept_gradient
+        ctx.resolutions, ctx.dense = resolutions, dense
         if precomputed is not None:
             return precomputed.features
         return extension().forward(points, tables, resolutions, dense)
@@ -132,16 +113,9 @@ class _HashGridFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         points, tables = ctx.saved_tensors
-        want_points = ctx.needs_input_grad[0]
-        kept = ctx.kept_gradient
-        if kept is not None:
-            grad_points = extension().backward_accumulate(grad_out, points, tables, ctx.resolutions, ctx.dense, want_points,
-                                                          kept.grad, kept.line_marks)
-            kept.pending = True
-            grad_tables = None
-        else:
-            grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense, want_points)
-        return (grad_points if want_points else None), grad_tables, None, None, None, None
+        grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
+                                                        ctx.needs_input_grad[0])
+        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None, None
 
 
 class HashGridFused(HashGridReference):
@@ -151,15 +125,6 @@ class HashGridFused(HashGridReference):
         super().__init__(config)
         self.dense = [config.level_is_dense(r) for r in self.resolutions]
         self.enabled = True  # False: compute with the reference (the bench compares both on one field)
-        self.kept_gradient: KeptTableGradient | None = None  # set by keep_table_gradient
-
-    def keep_table_gradient(self) -> KeptTableGradient:
-        """From now on the fused backward adds the tables' gradient into the returned
-        :class:`KeptTableGradient` (for :class:`~objnerf.train.optim.LazyAdam`) instead of
-        ``tables.grad``. The reference path (``enabled = False``) still fills ``tables.grad``."""
-        if self.kept_gradient is None:
-            self.kept_gradient = KeptTableGradient(self.tables.detach())
-        return self.kept_gradient
 
     def forward(self, points: torch.Tensor, precomputed: Precomputed | None = None) -> torch.Tensor:
         """``precomputed``: this encoding's output at ``points``, made earlier without grad."""
@@ -167,7 +132,7 @@ class HashGridFused(HashGridReference):
             return super().forward(points)
         if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
             raise ValueError("precomputed features do not match the points")
-        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed, self.kept_gradient)
+        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed)
 
 
 def build() -> None:

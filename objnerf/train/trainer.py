@@ -29,7 +29,7 @@ from objnerf.train.allocator import reuse_freed_memory
 from objnerf.train.data import PixelPool, build_pool
 from objnerf.train.encoding import HashGridConfig
 from objnerf.train.field import ObjectField
-from objnerf.train.optim import Adam, LazyAdam
+from objnerf.train.optim import Adam
 from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb, world_rays
 from objnerf.train.render import OccupancyGrid, render_rays
 
@@ -116,7 +116,9 @@ class Trainer:
         self.poses = PoseCorrection(initial, learnable=cfg.train.optimize_extrinsics).to(device)
         self.grid = OccupancyGrid(self.field.aabb, cfg.train.occupancy_resolution, setup.step,
                                   decay=cfg.train.occupancy_decay, threshold_opacity=cfg.train.occupancy_threshold).to(device)
-        self.field_optimizer, self.table_optimizer = self.field_optimizers(cfg.train)
+        # fused Adam: one pass over the 16.7 M table entries instead of several (6x faster here)
+        self.field_optimizer = Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
+                                    betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps)
         self.pose_optimizer = Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start, fused=False,
                                    betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
         self.pool = setup.pool.to(device)
@@ -130,29 +132,10 @@ class Trainer:
         self.samples_seen = 0
         self.train_seconds = 0.0
 
-    def field_optimizers(self, cfg: DictConfig) -> tuple[Adam, LazyAdam | None]:
-        """The field's optimisers: with ``table_adam: lazy``, Adam for the MLPs and
-        :class:`LazyAdam` for the hash tables (their fused backward then keeps its gradient for
-        it); with ``dense``, one Adam for everything (PyTorch's fused kernel: one pass over the
-        16.7 M table values instead of several, 6x faster here)."""
-        adam = {"lr": cfg.lr, "betas": tuple(cfg.adam_betas), "eps": cfg.adam_eps}
-        if cfg.table_adam == "dense":
-            return Adam(self.field.parameters(), fused=True, **adam), None
-        if cfg.table_adam != "lazy":
-            raise ConfigError("train.table_adam", f"{cfg.table_adam!r}; allowed: lazy, dense")
-        tables = self.field.encoding.tables
-        others = [p for p in self.field.parameters() if p is not tables]
-        kept = self.field.encoding.keep_table_gradient() if self.field.fused and self.device.type == "cpu" else None
-        return Adam(others, fused=True, **adam), LazyAdam(tables, kept_gradient=kept, **adam)
-
-    def field_optimizer_list(self) -> list:
-        return [self.field_optimizer] + ([self.table_optimizer] if self.table_optimizer is not None else [])
-
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
         progress = self.step_index / max(1, self.cfg.train.steps)
-        for optimizer in self.field_optimizer_list():
-            optimizer.lr = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
+        self.field_optimizer.lr = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
         start, end = self.cfg.train.extrinsics_lr_start, self.cfg.train.extrinsics_lr_end
         self.pose_optimizer.lr = start * (end / start) ** progress  # the paper: exponential decay
 
@@ -204,11 +187,10 @@ class Trainer:
                                  ray_weights=None if ray_weights is None else of_hits(ray_weights),
                                  robust=cfg.robust if self.robust_now() else None)
         self.set_learning_rates()
-        for optimizer in (*self.field_optimizer_list(), self.pose_optimizer):
-            optimizer.zero_grad()
+        self.field_optimizer.zero_grad()
+        self.pose_optimizer.zero_grad()
         loss.backward()
-        for optimizer in self.field_optimizer_list():
-            optimizer.step()
+        self.field_optimizer.step()
         if cfg.optimize_extrinsics:
             self.pose_optimizer.step()
         self.rays_seen += n_rays
@@ -242,7 +224,6 @@ class Trainer:
     def state(self) -> dict:
         return {"field": self.field.state_dict(), "poses": self.poses.state_dict(),
                 "field_optimizer": self.field_optimizer.state_dict(), "pose_optimizer": self.pose_optimizer.state_dict(),
-                "table_optimizer": self.table_optimizer.state_dict() if self.table_optimizer is not None else None,
                 "grid": self.grid.state_dict(), "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "step": self.step_index, "samples_seen": self.samples_seen, "train_seconds": self.train_seconds,
                 "rays_per_step": self.rays_per_step, "rays_seen": self.rays_seen}
@@ -252,8 +233,6 @@ class Trainer:
         self.poses.load_state_dict(state["poses"])
         self.field_optimizer.load_state_dict(state["field_optimizer"])
         self.pose_optimizer.load_state_dict(state["pose_optimizer"])
-        if self.table_optimizer is not None:
-            self.table_optimizer.load_state_dict(state["table_optimizer"])
         self.grid.load_state_dict(state["grid"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])

@@ -20,16 +20,11 @@
 #include <cstdint>
 #include <cstring>
 #include <vector>
-#ifdef __AVX512F__
-#include <immintrin.h>
-#endif
 
 namespace {
 
 constexpr uint32_t PRIME_Y = 2654435761u;
 constexpr uint32_t PRIME_Z = 805459861u;
-// floats in one 64-byte cache line: the lazy Adam step's unit of work
-constexpr int64_t LINE = 16;
 
 struct Level {
   uint32_t resolution;
@@ -125,18 +120,16 @@ void forward_impl(const float* x, const float* table, float* y, int64_t n, const
 }
 
 // g_level_major: the upstream gradient as L x N x F.
-// line_marks == nullptr: grad_table is overwritten. Otherwise the gradient is added to grad_table
-// and every LINE of it that a point touches is marked in line_marks (see lazy_adam_step).
 template <int F>
 void backward_impl(const float* x, const float* g_level_major, const float* table, float* grad_table, float* grad_points_by_level,
-                   uint8_t* line_marks, int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime) {
+                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime) {
   const int64_t f = F > 0 ? F : f_runtime;
   const int64_t n_levels = static_cast<int64_t>(levels.size());
   const uint32_t mask = static_cast<uint32_t>(table_size - 1);
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < n_levels; ++l) {
     float* level_grad = grad_table + l * table_size * f;
-    if (line_marks == nullptr) std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
+    std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
     const float* level_table = table + l * table_size * f;
     const float* upstream_level = g_level_major + l * n * f;
     float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
@@ -144,14 +137,8 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
     for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
       const float* upstream = upstream_level + p * f;
       for (int c = 0; c < 8; ++c) {
-        const int64_t first = (l * table_size + static_cast<int64_t>(cell.index[c])) * f;
-        float* entry = grad_table + first;
+        float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * f;
         for (int64_t k = 0; k < f; ++k) entry[k] += cell.weight[c] * upstream[k];
-        if (line_marks != nullptr) {
-          // a level's lines are its own (table_size * f is a multiple of LINE), so threads never share a mark
-          line_marks[first / LINE] = 1;
-          line_marks[(first + f - 1) / LINE] = 1;
-        }
       }
       if (gp == nullptr) return;
       // d/dx_a sum_c w_c <f_c, g> with dw_c/dfrac_a = (+-1) prod_{b != a} w_b and dfrac_a/dx_a = N
@@ -231,142 +218,10 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
   if (f == 2) {
     backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, nullptr, n, levels, table_size, f);
+                     gpl, n, levels, table_size, f);
   } else {
     backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, nullptr, n, levels, table_size, f);
+                     gpl, n, levels, table_size, f);
   }
   return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
-}
-
-// The backward of a training step with the lazy Adam step (objnerf/train/optim.py, LazyAdam):
-// adds the tables' gradient to `grad_tables` (kept zero between steps by lazy_adam_step) and marks
-// the 64-byte lines it touched in `line_marks` (one byte a line), instead of zeroing and filling a
-// whole dense gradient. Returns the points' gradient (empty unless want_point_grad).
-torch::Tensor hashgrid_backward_accumulate(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
-                                           std::vector<int64_t> resolutions, std::vector<bool> dense, bool want_point_grad,
-                                           torch::Tensor grad_tables, torch::Tensor line_marks) {
-  check_inputs(points, tables, resolutions.size());
-  const auto levels = make_levels(resolutions, dense);
-  const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
-  TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == n && grad_out.size(1) == n_levels * f, "grad_out must be N x (L F)");
-  TORCH_CHECK(grad_out.scalar_type() == torch::kFloat32, "grad_out must be float32");
-  TORCH_CHECK(grad_tables.sizes() == tables.sizes() && grad_tables.scalar_type() == torch::kFloat32 && grad_tables.is_contiguous(),
-              "grad_tables must be a contiguous float32 tensor shaped like the tables");
-  TORCH_CHECK((table_size * f) % LINE == 0, "lazy Adam: a level's table must fill whole 64-byte lines (T F a multiple of 16)");
-  TORCH_CHECK(line_marks.scalar_type() == torch::kUInt8 && line_marks.is_contiguous() && line_marks.numel() == tables.numel() / LINE,
-              "line_marks must be contiguous uint8, one per 16 table values");
-  grad_out = grad_out.contiguous();
-  auto level_major = torch::empty({n_levels, n, f}, grad_out.options());
-  transpose_levels(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f, false);
-  auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
-  float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
-  uint8_t* marks = line_marks.data_ptr<uint8_t>();
-  if (f == 2) {
-    backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, marks, n, levels, table_size, f);
-  } else {
-    backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, marks, n, levels, table_size, f);
-  }
-  return want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor();
-}
-
-// One line of lazy_adam_step (16 values from `first`); returns 1 if a value's step count would pass
-// max_step (it is then left alone). AVX-512 where the build has it: the compiler does not vectorise
-// the scalar loop (its blends and gathers), which ran 2x slower than dense Adam over every value.
-// Both forms do the same IEEE float operations in the same order.
-static inline int32_t lazy_adam_line(int64_t first, float* p, float* g, float* m, float* v, int32_t* t, const float* size_of_step,
-                              const float* bias2, int32_t max_step, float b1, float one_minus_b1, float b2, float one_minus_b2,
-                              float epsilon) {
-#ifdef __AVX512F__
-  static_assert(LINE == 16, "one AVX-512 register a line");
-  const __m512 gv = _mm512_loadu_ps(g + first);
-  const __mmask16 touched = _mm512_cmp_ps_mask(gv, _mm512_setzero_ps(), _CMP_NEQ_UQ);  // as C++'s g != 0
-  _mm512_storeu_ps(g + first, _mm512_setzero_ps());
-  if (touched == 0) return 0;
-  const __m512i next = _mm512_add_epi32(_mm512_loadu_si512(t + first), _mm512_set1_epi32(1));
-  const __m512i top = _mm512_set1_epi32(max_step);
-  const __mmask16 past = _mm512_mask_cmpgt_epi32_mask(touched, next, top);
-  const __mmask16 step = touched & static_cast<__mmask16>(~past);
-  const __m512i row = _mm512_mask_blend_epi32(step, _mm512_set1_epi32(1), next);
-  const __m512 mi = _mm512_add_ps(_mm512_mul_ps(_mm512_set1_ps(b1), _mm512_loadu_ps(m + first)),
-                                  _mm512_mul_ps(_mm512_set1_ps(one_minus_b1), gv));
-  const __m512 vi = _mm512_add_ps(_mm512_mul_ps(_mm512_set1_ps(b2), _mm512_loadu_ps(v + first)),
-                                  _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(one_minus_b2), gv), gv));
-  const __m512 denom = _mm512_add_ps(_mm512_div_ps(_mm512_sqrt_ps(vi), _mm512_i32gather_ps(row, bias2, 4)),
-                                     _mm512_set1_ps(epsilon));
-  const __m512 pi = _mm512_sub_ps(_mm512_loadu_ps(p + first),
-                                  _mm512_div_ps(_mm512_mul_ps(_mm512_i32gather_ps(row, size_of_step, 4), mi), denom));
-  _mm512_mask_storeu_epi32(t + first, step, next);
-  _mm512_mask_storeu_ps(m + first, step, mi);
-  _mm512_mask_storeu_ps(v + first, step, vi);
-  _mm512_mask_storeu_ps(p + first, step, pi);
-  return past != 0;
-#else
-  int32_t overflow = 0;
-  for (int64_t i = first; i < first + LINE; ++i) {
-    const float gi = g[i];
-    g[i] = 0.0f;
-    if (gi == 0.0f) continue;
-    const int32_t ti = t[i] + 1;
-    if (ti > max_step) {
-      overflow = 1;
-      continue;
-    }
-    t[i] = ti;
-    m[i] = b1 * m[i] + one_minus_b1 * gi;
-    v[i] = b2 * v[i] + (one_minus_b2 * gi) * gi;
-    const float denom = std::sqrt(v[i]) / bias2[ti] + epsilon;
-    p[i] = p[i] - (size_of_step[ti] * m[i]) / denom;
-  }
-  return overflow;
-#endif
-}
-
-// tiny-cuda-nn's Adam over the marked lines only: each value of a marked line whose gradient is
-// not zero takes one Adam step with its own step count t (bias corrections per value):
-//   t += 1;  m = b1 m + (1 - b1) g;  v = b2 v + ((1 - b2) g) g;
-//   p -= step_size[t] m / (sqrt(v) / bias2_sqrt[t] + eps)
-// with step_size[t] = lr / (1 - b1^t) and bias2_sqrt[t] = sqrt(1 - b2^t) tabulated by the caller.
-// Values with a zero gradient (every value no sample touched) are left as they are. The marked
-// lines' gradients and the marks are cleared, ready for the next backward. The order of the
-// float operations is LazyAdam.reference_step's (no FMA here: -ffp-contract=off), so the two
-// agree to rounding: std::sqrt is correctly rounded, torch's vectorised sqrt is sometimes 1 ulp off.
-void lazy_adam_step(torch::Tensor params, torch::Tensor grads, torch::Tensor line_marks, torch::Tensor exp_avg,
-                    torch::Tensor exp_avg_sq, torch::Tensor steps, torch::Tensor step_size, torch::Tensor bias2_sqrt,
-                    double beta1, double beta2, double eps) {
-  const int64_t n = params.numel();
-  for (const auto* t : {&params, &grads, &exp_avg, &exp_avg_sq}) {
-    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat32 && t->is_contiguous() && t->numel() == n,
-                "lazy Adam: parameters, gradients and moments must be contiguous float32 CPU tensors of one size");
-  }
-  TORCH_CHECK(steps.scalar_type() == torch::kInt32 && steps.is_contiguous() && steps.numel() == n, "lazy Adam: int32 step counts, one a value");
-  TORCH_CHECK(n % LINE == 0 && line_marks.scalar_type() == torch::kUInt8 && line_marks.numel() == n / LINE, "lazy Adam: one mark per 16 values");
-  TORCH_CHECK(step_size.scalar_type() == torch::kFloat32 && bias2_sqrt.scalar_type() == torch::kFloat32 &&
-              step_size.is_contiguous() && bias2_sqrt.is_contiguous() && step_size.numel() == bias2_sqrt.numel(),
-              "lazy Adam: float32 tables of step sizes and bias corrections");
-  float* p = params.data_ptr<float>();
-  float* g = grads.data_ptr<float>();
-  float* m = exp_avg.data_ptr<float>();
-  float* v = exp_avg_sq.data_ptr<float>();
-  int32_t* t = steps.data_ptr<int32_t>();
-  uint8_t* marks = line_marks.data_ptr<uint8_t>();
-  const float* size_of_step = step_size.data_ptr<float>();
-  const float* bias2 = bias2_sqrt.data_ptr<float>();
-  TORCH_CHECK(step_size.numel() >= 2, "lazy Adam: the step-size table needs a row for t = 1");
-  const int32_t max_step = static_cast<int32_t>(step_size.numel() - 1);
-  const int64_t lines = n / LINE;
-  const float b1 = static_cast<float>(beta1), one_minus_b1 = static_cast<float>(1.0 - beta1);
-  const float b2 = static_cast<float>(beta2), one_minus_b2 = static_cast<float>(1.0 - beta2);
-  const float epsilon = static_cast<float>(eps);
-  int32_t overflow = 0;
-#pragma omp parallel for schedule(static) reduction(| : overflow)
-  for (int64_t line = 0; line < lines; ++line) {
-    if (marks[line] == 0) continue;
-    marks[line] = 0;
-    overflow |= lazy_adam_line(line * LINE, p, g, m, v, t, size_of_step, bias2, max_step, b1, one_minus_b1, b2,
-                               one_minus_b2, epsilon);
-  }
-  TORCH_CHECK(overflow == 0, "lazy Adam: a value stepped past the step-size table (", max_step, " steps): the step counts and the table disagree");
 }
