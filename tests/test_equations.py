@@ -281,3 +281,45 @@ def test_adam_matches_torch_optim_bitwise(fused: bool):
     with pytest.raises(ValueError, match="shape"):
         Adam([torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(7))], lr=0.1, betas=(0.9, 0.99),
              eps=1e-15, fused=fused).load_state_dict(ours.state_dict())
+
+
+def test_adam_live_blocks_change_nothing_but_the_work():
+    """The fused step over a hash encoding's live blocks only (its dense levels' reachable rows)
+    gives bitwise the parameters and moments of the step over every entry, for gradients from
+    real encodings; a gradient outside the blocks would show (it is the blocks' promise)."""
+    from objnerf.train.encoding import HashGridConfig, HashGridReference
+    from objnerf.train.optim import Adam
+
+    torch.manual_seed(0)
+    config = HashGridConfig(levels=3, log2_table_size=8, features_per_level=2, base_resolution=2, finest_resolution=12)
+    encoding = HashGridReference(config)
+    blocks = encoding.live_blocks()
+    assert blocks[0] == (0, slice(0, 27)) and blocks[2] == (2, slice(0, 256))  # 3^3 dense corners; hashed: all
+    start = encoding.tables.detach().clone()
+    every, live = torch.nn.Parameter(start.clone()), torch.nn.Parameter(start.clone())
+    optimisers = [Adam([every], lr=1e-2, betas=(0.9, 0.99), eps=1e-15, fused=True),
+                  Adam([live], lr=1e-2, betas=(0.9, 0.99), eps=1e-15, fused=True, live_blocks={live: blocks})]
+    generator = torch.Generator().manual_seed(1)
+    for step in range(4):
+        points = torch.rand(200, 3, generator=generator)
+        upstream = torch.randn(200, encoding.output_dim, generator=generator)
+        encoding.tables.grad = None
+        (encoding(points) * upstream).sum().backward()
+        for param, optimiser in zip((every, live), optimisers):
+            param.grad = encoding.tables.grad.clone()
+            optimiser.lr = 1e-2 * 0.7 ** step
+            optimiser.step()
+    assert torch.equal(every, live)
+    for key in ("exp_avg", "exp_avg_sq", "step"):
+        assert torch.equal(optimisers[0].state[0][key], optimisers[1].state[0][key])
+    assert not torch.equal(every[0, :27], start[0, :27])  # the live rows did move
+    live.grad = torch.zeros_like(live)
+    live.grad[0, 30] = 1.0  # a row of the dense level no point reaches
+    every.grad = live.grad.clone()
+    optimisers[0].step()
+    optimisers[1].step()
+    assert not torch.equal(every, live)
+    with pytest.raises(ValueError, match="contiguous"):
+        Adam([every], lr=1e-2, betas=(0.9, 0.99), eps=1e-15, fused=True, live_blocks={every: [(slice(None), 0)]})
+    with pytest.raises(ValueError, match="not one of the parameters"):
+        Adam([every], lr=1e-2, betas=(0.9, 0.99), eps=1e-15, fused=True, live_blocks={live: blocks})

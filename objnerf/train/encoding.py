@@ -91,6 +91,18 @@ class HashGridReference(nn.Module):
     def output_dim(self) -> int:
         return self.config.output_dim
 
+    def live_blocks(self) -> list[tuple[int, slice]]:
+        """The blocks of ``tables`` that points can reach, as index tuples: a dense level's
+        ``(N_l + 1)^3`` corners, a hashed level's whole table. Nothing outside ever has a
+        gradient (the optimiser skips it).
+
+        >>> HashGridReference(HashGridConfig(levels=2, log2_table_size=6, base_resolution=2, finest_resolution=8)).live_blocks()
+        [(0, slice(0, 27, None)), (1, slice(0, 64, None))]
+        """
+        table_size = self.config.table_size
+        return [(level, slice(0, (r + 1) ** 3 if self.config.level_is_dense(r) else table_size))
+                for level, r in enumerate(self.resolutions)]
+
     def forward(self, points: torch.Tensor, precomputed=None) -> torch.Tensor:
         """``points``: N x 3 in [0, 1]^3 -> N x (L F) features. ``precomputed`` (features made
         earlier without grad, see ``fused.Precomputed``) is a hint the reference ignores."""

@@ -19,6 +19,13 @@ Worked example: one step from ``m = v = 0`` with ``g = 2``, ``lr = 0.1`` and a t
 step of ``torch.optim.Adam`` on the CPU (``foreach`` off), as the pose corrections always have.
 Parameters without a gradient in a step are skipped, and their state is made the first time they
 have one, as in ``torch.optim``.
+
+``live_blocks`` (fused only) names, for a parameter, the blocks of it that can ever have a
+gradient (index tuples, each selecting a contiguous block): the fused step then visits only
+those. The values outside never change anyway: with ``g = m = v = 0`` the step is
+``p - lr * 0 / (0 + eps) = p``. The hash encoding's dense coarse levels use 0.33 M of their
+2.6 M table entries, so the bench's tables step over 6.1 M entries, not 8.4 M (bitwise the same
+result, ``tests/test_equations.py``).
 """
 
 from __future__ import annotations
@@ -27,10 +34,21 @@ import torch
 
 
 class Adam:
-    def __init__(self, params, lr: float, betas: tuple[float, float], eps: float, fused: bool):
+    def __init__(self, params, lr: float, betas: tuple[float, float], eps: float, fused: bool,
+                 live_blocks: dict[torch.Tensor, list[tuple]] | None = None):
         self.params = list(params)
         if not self.params:
             raise ValueError("Adam: no parameters to optimise")
+        self.live_blocks: dict[int, list[tuple]] = {}  # parameter index -> its blocks
+        for param, blocks in (live_blocks or {}).items():
+            if not fused:
+                raise ValueError("Adam: live_blocks needs the fused step")
+            index = next((i for i, p in enumerate(self.params) if p is param), None)
+            if index is None:
+                raise ValueError("Adam: live_blocks names a tensor that is not one of the parameters")
+            if not all(param[block].is_contiguous() for block in blocks):
+                raise ValueError("Adam: each live block must be a contiguous part of its parameter")
+            self.live_blocks[index] = list(blocks)
         self.lr, self.betas, self.eps, self.fused = float(lr), (float(betas[0]), float(betas[1])), float(eps), fused
         self.state: dict[int, dict[str, torch.Tensor]] = {}  # parameter index -> step, exp_avg, exp_avg_sq
 
@@ -54,17 +72,25 @@ class Adam:
             return
         states = [self._state(i) for i in indices]
         if self.fused:
-            self._fused_step([self.params[i] for i in indices], states)
+            self._fused_step(indices, states)
         else:
             for i, state in zip(indices, states):
                 self._single_step(self.params[i], state)
 
-    def _fused_step(self, params: list[torch.Tensor], states: list[dict[str, torch.Tensor]]) -> None:
-        steps = [s["step"] for s in states]
-        torch._foreach_add_(steps, 1)
+    def _fused_step(self, indices: list[int], states: list[dict[str, torch.Tensor]]) -> None:
+        torch._foreach_add_([s["step"] for s in states], 1)
+        # the kernel only reads the step counts, so a parameter's blocks can share its count
+        params, grads, exp_avgs, exp_avg_sqs, steps = [], [], [], [], []
+        for index, state in zip(indices, states):
+            p = self.params[index]
+            for block in self.live_blocks.get(index, [(...,)]):
+                params.append(p[block])
+                grads.append(p.grad[block])
+                exp_avgs.append(state["exp_avg"][block])
+                exp_avg_sqs.append(state["exp_avg_sq"][block])
+                steps.append(state["step"])
         beta1, beta2 = self.betas
-        torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
-                           [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=self.lr,
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=self.lr,
                            beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, maximize=False,
                            grad_scale=None, found_inf=None)
 

@@ -116,9 +116,12 @@ class Trainer:
         self.poses = PoseCorrection(initial, learnable=cfg.train.optimize_extrinsics).to(device)
         self.grid = OccupancyGrid(self.field.aabb, cfg.train.occupancy_resolution, setup.step,
                                   decay=cfg.train.occupancy_decay, threshold_opacity=cfg.train.occupancy_threshold).to(device)
-        # fused Adam: one pass over the 16.7 M table entries instead of several (6x faster here)
+        # fused Adam: one pass over the table entries instead of several (6x faster here), and
+        # only over those points can reach (the dense levels' unused rows never change)
+        encoding = self.field.encoding
         self.field_optimizer = Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
-                                    betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps)
+                                    betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps,
+                                    live_blocks={encoding.tables: encoding.live_blocks()})
         self.pose_optimizer = Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start, fused=False,
                                    betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
         self.pool = setup.pool.to(device)
