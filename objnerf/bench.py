@@ -206,6 +206,31 @@ def encoding_throughput(implementation: str, repeats: int) -> float:
     return ENCODING_POINTS / statistics.median(times[1:])
 
 
+def adam_step_seconds(trainer, repeats: int) -> dict:
+    """Seconds of one field optimiser step on the trained field's own tables (a fixed cost of
+    every step, whatever its batch): ``default`` steps the rows points can reach (the encoding's
+    live blocks), ``every_entry`` all of them, as before; alternating, on copies, with one random
+    gradient."""
+    from objnerf.train.optim import Adam
+
+    encoding, cfg = trainer.field.encoding, trainer.cfg.train
+    gradient = torch.randn(encoding.tables.shape, generator=torch.Generator().manual_seed(3)) * 1e-3
+    times: dict[str, list[float]] = {"default": [], "every_entry": []}
+    optimisers = {}
+    for label in times:
+        param = torch.nn.Parameter(encoding.tables.detach().clone())
+        blocks = {param: encoding.live_blocks()} if label == "default" else None
+        optimisers[label] = (param, Adam([param], lr=cfg.lr, betas=tuple(cfg.adam_betas), eps=cfg.adam_eps, fused=True,
+                                         live_blocks=blocks))
+    for _ in range(repeats + 1):  # the first allocates the moments
+        for label, (param, optimiser) in optimisers.items():
+            param.grad = gradient
+            start = time.perf_counter()
+            optimiser.step()
+            times[label].append(time.perf_counter() - start)
+    return {label: statistics.median(values[1:]) for label, values in times.items()}
+
+
 def run(cfg: DictConfig) -> dict:
     quick = cfg.quick
     data_root = Path(os.environ.get("OBJNERF_BENCH_DATA", "results/bench-data"))
@@ -236,6 +261,7 @@ def run(cfg: DictConfig) -> dict:
     result["train_samples_per_s"] = {k: steady["samples"][k] for k in ("default", "reference")}
     result["train_rays_per_s"] = {k: steady["rays"][k] for k in ("default", "reference")}
     result["grid_update_s"] = steady["grid"]
+    result["adam_step_s"] = adam_step_seconds(trainer, 3 if quick else 15)
     result["mlp_bfloat16_speedup"] = steady["bfloat16"]
     result["encoding_points_per_s"] = {label: encoding_throughput(implementation, 3 if quick else 5)
                                        for implementation, label in (("auto", "default"), ("reference", "reference"))}
@@ -255,6 +281,8 @@ def table(result: dict) -> str:
     d, r = result["surface_metrics_s"]["default"], result["surface_metrics_s"]["reference"]
     rows.append(f"| surface_metrics_s ({result['mesh_faces']:,} faces) | {d:.2f} | {r:.2f} | {r / d:.1f}x |")
     rows.append(f"| mesh_extraction_s | {result['mesh_extraction_s']:.2f} | | |")
+    d, r = result["adam_step_s"]["default"], result["adam_step_s"]["every_entry"]
+    rows.append(f"| adam_step_s (reachable rows; every entry) | {d:.4f} | {r:.4f} | {r / d:.1f}x |")
     speedup = result["mlp_bfloat16_speedup"]
     rows.append(f"| mlp_bfloat16_speedup (same trainer, alternating) | {'n/a' if speedup is None else f'{speedup:.2f}x'} | | |")
     ttq = result["time_to_quality_s"]

@@ -523,6 +523,7 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
         assert set(bench[key]) == {"default", "reference"} and all(v > 0 for v in bench[key].values()), key
     if bench["mesh_faces"]:  # the two distances score the 40-step field's mesh alike
         assert bench["surface_chamfer_cm"]["default"] == pytest.approx(bench["surface_chamfer_cm"]["reference"], rel=1e-6)
+    assert set(bench["adam_step_s"]) == {"default", "every_entry"} and all(v > 0 for v in bench["adam_step_s"].values())
     assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
     assert "| train_samples_per_s |" in result.stdout
     from objnerf.train.field import fused_kernels_here
