@@ -493,6 +493,36 @@ def test_required_fused_kernels_that_cannot_build_are_a_one_line_error(tiny_data
     assert "Traceback" not in result.stderr and not (tmp_path / "run").exists()
 
 
+def test_subnormals_are_flushed_in_every_thread():
+    """torch.set_flush_denormal flags the calling thread only; ours flags every OpenMP thread, so
+    a parallel product that makes subnormals gives exact zeros in every element (checked on the
+    bits: a thread that flushes also reads subnormals as zero, so float comparisons would not
+    tell)."""
+    from objnerf.train import fused
+
+    ext = fused.extension()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        ext.flush_subnormals_everywhere(False)
+        torch.set_flush_denormal(True)
+        assert ext.flush_subnormals_everywhere(False) == [True, False]  # the main thread only
+        tiny = torch.full((1 << 20,), 3e-39)  # parallel ops split it between the two threads
+
+        def subnormal_bits(values: torch.Tensor) -> int:
+            bits = values.view(torch.int32) & 0x7FFFFFFF
+            return int(((bits > 0) & (bits < 0x00800000)).sum())
+
+        torch.set_flush_denormal(False)
+        assert subnormal_bits(tiny * 0.5) == 1 << 20  # nothing flushed anywhere
+        assert fused.flush_subnormals_in_every_thread() == [False, False]
+        assert subnormal_bits(tiny * 0.5) == 0
+        assert ext.flush_subnormals_everywhere(True) == [True, True]
+    finally:
+        ext.flush_subnormals_everywhere(False)
+        torch.set_num_threads(threads)
+
+
 def test_the_fused_marcher_checks_its_inputs():
     from objnerf.train import fused
 

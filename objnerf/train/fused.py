@@ -29,7 +29,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "subnormals.cpp", "module.cpp")]
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
@@ -88,6 +88,14 @@ def extension():
 
 def available() -> bool:
     return extension() is not None
+
+
+def flush_subnormals_in_every_thread() -> list[bool]:
+    """Flush subnormal floats to zero in every OpenMP thread (``csrc/subnormals.cpp``): what
+    ``torch.set_flush_denormal(True)`` does in the calling thread only. Returns which threads
+    had it already (a worker made before the call had not: Adam then took 18.6 ms instead of 8.5
+    a late step)."""
+    return list(extension().flush_subnormals_everywhere(True))
 
 
 class Precomputed:

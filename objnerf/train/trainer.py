@@ -111,6 +111,10 @@ class Trainer:
         grid_cfg = HashGridConfig(**plain(cfg.train.field))
         aabb = torch.from_numpy(setup.target.aabb).float()
         self.field = ObjectField(aabb, grid_cfg, kernels=cfg.train.kernels, hidden=cfg.train.mlp_width).to(device)
+        if device.type == "cpu" and self.field.fused:
+            from objnerf.train import fused
+
+            fused.flush_subnormals_in_every_thread()  # the flag above is the main thread's only
         self.compute = provenance.compute_record(device, self.field.fused, self.field.mlp_dtype)
         initial = torch.from_numpy(np.stack([f.transform_matrix for f in setup.train_frames])).float()
         self.poses = PoseCorrection(initial, learnable=cfg.train.optimize_extrinsics).to(device)

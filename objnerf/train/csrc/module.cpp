@@ -11,10 +11,13 @@ std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution);
 torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles);
+std::vector<bool> flush_subnormals_everywhere(bool on);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP)");
   m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP)");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
+  m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
+        "set (or clear) flush-to-zero and denormals-are-zero in every OpenMP thread; which threads had them");
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }
