@@ -5,12 +5,14 @@
 // (dense levels) or through the spatial hash, and the features are blended trilinearly.
 //
 // What made it fast here (measured on 2 cores, see the README):
-// - Threads split the *levels*: each level has its own table, so the backward scatters
-//   gradients without atomics (2.4x faster than point-parallel atomic adds), and a thread works
-//   in one table at a time.
-// - Both passes work in level-major order (L x N x F): the forward writes it and transposes once
-//   at the end, the backward transposes the upstream gradient first. Writing N x (L F) rows
-//   level by level made both threads write into the same cache lines (2.5x slower forward).
+// - In the backward, threads split the *levels*: each level has its own table, so the backward
+//   scatters gradients without atomics (2.4x faster than point-parallel atomic adds), and a
+//   thread works in one table at a time. It works in level-major order (L x N x F), the upstream
+//   gradient transposed first: writing N x (L F) rows level by level made both threads write
+//   into the same cache lines (2.5x slower).
+// - In the forward, threads split the *points* in chunks that go through every level, writing
+//   the N x (L F) rows directly (no transpose; 3 to 13 % faster than levels split and a transpose,
+//   the same values to the bit: docs/performance.md, fourth round).
 // - Corners are prefetched a few points ahead (for_each_cell).
 // - Indices are computed in 32 bits: T is a power of two no larger than 2^24, and the low 32
 //   bits of a product depend only on the low 32 bits of its factors, so (h mod T) is exact.
@@ -97,25 +99,35 @@ void for_each_cell(const float* x, int64_t n, const Level& level, uint32_t mask,
 }
 
 // F is a template parameter so that the common F = 2 unrolls; F = 0 means "read it at run time".
-// Writes y as L x N x F (level-major: one contiguous stream per thread).
+// Writes y as N x (L F) rows. Threads split the points in chunks, each chunk going through every
+// level while its rows (CHUNK x L F floats, 256 KB) stay in L2; so no two threads write one line,
+// and no transpose is needed afterwards (splitting the levels instead, as the backward must,
+// wrote level-major and transposed: a pass over the output more).
+constexpr int64_t CHUNK = 2048;
+
 template <int F>
 void forward_impl(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
                   int64_t table_size, int64_t f_runtime) {
   const int64_t f = F > 0 ? F : f_runtime;
   const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const int64_t width = n_levels * f;
   const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
 #pragma omp parallel for schedule(dynamic, 1)
-  for (int64_t l = 0; l < n_levels; ++l) {
-    const float* level_table = table + l * table_size * f;
-    float* out = y + l * n * f;
-    for_each_cell(x, n, levels[l], mask, level_table, f, [&](int64_t p, const Cell& cell) {
-      float* target = out + p * f;
-      for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
-      for (int c = 0; c < 8; ++c) {
-        const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
-        for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
-      }
-    });
+  for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
+    const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
+    for (int64_t l = 0; l < n_levels; ++l) {
+      const float* level_table = table + l * table_size * f;
+      float* out = y + first * width + l * f;
+      for_each_cell(x + 3 * first, count, levels[l], mask, level_table, f, [&](int64_t p, const Cell& cell) {
+        float* target = out + p * width;
+        for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
+        for (int c = 0; c < 8; ++c) {
+          const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
+          for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
+        }
+      });
+    }
   }
 }
 
@@ -189,14 +201,12 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), table_size = tables.size(1), f = tables.size(2);
   const int64_t n_levels = static_cast<int64_t>(levels.size());
-  auto out = torch::empty({n_levels, n, f}, points.options());
-  if (f == 2) {
-    forward_impl<2>(points.data_ptr<float>(), tables.data_ptr<float>(), out.data_ptr<float>(), n, levels, table_size, f);
-  } else {
-    forward_impl<0>(points.data_ptr<float>(), tables.data_ptr<float>(), out.data_ptr<float>(), n, levels, table_size, f);
-  }
   auto rows = torch::empty({n, n_levels * f}, points.options());
-  transpose_levels(out.data_ptr<float>(), rows.data_ptr<float>(), n, n_levels, f, true);
+  if (f == 2) {
+    forward_impl<2>(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size, f);
+  } else {
+    forward_impl<0>(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size, f);
+  }
   return rows;
 }
 
