@@ -175,20 +175,14 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
   }
 }
 
-// Between level-major L x N x F and row-major N x (L F). torch's generic strided copy took
-// 6 to 9 ms for one such transpose of 100k points here; this takes about 2.
-void transpose_levels(const float* in, float* out, int64_t n, int64_t n_levels, int64_t f, bool to_rows) {
+// Row-major N x (L F) -> level-major L x N x F (the backward's upstream gradient). torch's
+// generic strided copy took 6 to 9 ms for one such transpose of 100k points here; this takes
+// about 2.
+void rows_to_level_major(const float* rows, float* level_major, int64_t n, int64_t n_levels, int64_t f) {
 #pragma omp parallel for schedule(static)
   for (int64_t p = 0; p < n; ++p) {
     for (int64_t l = 0; l < n_levels; ++l) {
-      const int64_t level_major = (l * n + p) * f, row_major = (p * n_levels + l) * f;
-      for (int64_t k = 0; k < f; ++k) {
-        if (to_rows) {
-          out[row_major + k] = in[level_major + k];
-        } else {
-          out[level_major + k] = in[row_major + k];
-        }
-      }
+      for (int64_t k = 0; k < f; ++k) level_major[(l * n + p) * f + k] = rows[(p * n_levels + l) * f + k];
     }
   }
 }
@@ -222,7 +216,7 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   grad_out = grad_out.contiguous();
   // N x L x F -> L x N x F, one contiguous stream per level
   auto level_major = torch::empty({n_levels, n, f}, grad_out.options());
-  transpose_levels(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f, false);
+  rows_to_level_major(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f);
   auto grad_tables = torch::empty_like(tables);
   auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
