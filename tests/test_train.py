@@ -88,6 +88,35 @@ def test_fused_marcher_matches_the_reference(warm: bool, jitter: bool):
     assert torch.equal(got.t_starts, expected.t_starts) and torch.equal(got.t_ends, expected.t_ends)
 
 
+def test_fused_marcher_matches_the_reference_on_axis_rays_and_a_sparse_grid():
+    """Rays along the axes (direction components exactly 0, so positions sit on cell faces for
+    whole runs) and from inside the box, through a sparse grid: the reference's samples, bit
+    for bit."""
+    generator = torch.Generator().manual_seed(9)
+    aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]])
+    grid = OccupancyGrid(aabb, 32, 0.002, decay=0.95, threshold_opacity=0.01)
+    grid.occupied.copy_(torch.rand(32**3, generator=generator) < 0.03)
+    grid.updated.fill_(True)
+    inside = aabb[0] + torch.rand(300, 3, generator=generator) * (aabb[1] - aabb[0])
+    outside = torch.randn(300, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, 0.8])
+    origins = torch.cat([inside, outside])
+    directions = torch.nn.functional.normalize(torch.randn(600, 3, generator=generator), dim=-1)
+    axes = torch.eye(3).repeat(50, 1) * torch.where(torch.rand(150, 1, generator=generator) < 0.5, -1.0, 1.0)
+    directions[:150] = axes  # along the axes, from inside
+    directions[300:450] = torch.nn.functional.normalize(torch.tensor([0.05, 0.07, 0.2]) - origins[300:450], dim=-1)
+    t_near, t_far = intersect_aabb(origins, directions, aabb)
+    hits = torch.isfinite(t_near)
+    origins, directions, t_near, t_far = origins[hits], directions[hits], t_near[hits].clamp(min=0), t_far[hits]
+    assert len(origins) > 400
+    offsets = torch.rand(len(origins), generator=generator)
+    steps = march_steps(t_near, t_far, 0.002, 1024)
+    expected = march_rays_reference(origins, directions, t_near, t_far, 0.002, steps, grid, offsets)
+    got = march_rays(origins, directions, t_near, t_far, 0.002, 1024, grid, offsets)
+    assert len(expected.ray_indices) > 1500
+    assert torch.equal(got.ray_indices, expected.ray_indices)
+    assert torch.equal(got.t_starts, expected.t_starts)
+
+
 def test_aabb_clipping_against_brute_force():
     rng = np.random.default_rng(0)
     aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]], dtype=torch.float64)

@@ -5,7 +5,10 @@
 // position o + t_k d falls in an occupied cell, and returns them ray by ray, in order. The float
 // operations are the reference's, one by one (this file is built with -ffp-contract=off), so
 // both give the same samples bit for bit.
+#include <omp.h>
 #include <torch/extension.h>
+
+#include <algorithm>
 #include <cstdint>
 #include <vector>
 
@@ -80,34 +83,38 @@ std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions
     m.lower[a] = b[a];
     m.extent[a] = b[3 + a] - b[a];
   }
-  std::vector<int64_t> start(n_rays + 1, 0);
-#pragma omp parallel for schedule(static)
-  for (int64_t r = 0; r < n_rays; ++r) {
-    int64_t count = 0;
-    for (int64_t k = 0; k < m.max_samples; ++k) {
-      const float t = m.t_mid(r, k);
-      if (!(t < m.t_far[r])) break;  // t grows with k
-      count += m.keep(r, t);
+  // One pass: each thread marches a contiguous block of rays into its own buffers, which are
+  // then concatenated in block order (packed, as two passes, count then write, would give; the
+  // single pass halves the marching, about 2 ms of a late training step here).
+  const int max_threads = omp_get_max_threads();
+  std::vector<std::vector<int64_t>> block_rays(max_threads);
+  std::vector<std::vector<float>> block_t(max_threads);
+#pragma omp parallel num_threads(max_threads)
+  {
+    const int64_t id = omp_get_thread_num(), n_threads = omp_get_num_threads();
+    std::vector<int64_t>& rays = block_rays[id];
+    std::vector<float>& ts = block_t[id];
+    for (int64_t r = n_rays * id / n_threads; r < n_rays * (id + 1) / n_threads; ++r) {
+      for (int64_t k = 0; k < m.max_samples; ++k) {
+        const float t = m.t_mid(r, k);
+        if (!(t < m.t_far[r])) break;  // t grows with k
+        if (m.keep(r, t)) {
+          rays.push_back(r);
+          ts.push_back(t);
+        }
+      }
     }
-    start[r + 1] = count;
   }
-  for (int64_t r = 0; r < n_rays; ++r) start[r + 1] += start[r];
-  auto ray_indices = torch::empty({start[n_rays]}, torch::kInt64);
-  auto t_mid = torch::empty({start[n_rays]}, torch::kFloat32);
+  std::vector<int64_t> start(max_threads + 1, 0);
+  for (int i = 0; i < max_threads; ++i) start[i + 1] = start[i] + static_cast<int64_t>(block_rays[i].size());
+  auto ray_indices = torch::empty({start[max_threads]}, torch::kInt64);
+  auto t_mid = torch::empty({start[max_threads]}, torch::kFloat32);
   int64_t* ri = ray_indices.data_ptr<int64_t>();
   float* tm = t_mid.data_ptr<float>();
 #pragma omp parallel for schedule(static)
-  for (int64_t r = 0; r < n_rays; ++r) {
-    int64_t out = start[r];
-    for (int64_t k = 0; k < m.max_samples; ++k) {
-      const float t = m.t_mid(r, k);
-      if (!(t < m.t_far[r])) break;
-      if (m.keep(r, t)) {
-        ri[out] = r;
-        tm[out] = t;
-        ++out;
-      }
-    }
+  for (int i = 0; i < max_threads; ++i) {
+    std::copy(block_rays[i].begin(), block_rays[i].end(), ri + start[i]);
+    std::copy(block_t[i].begin(), block_t[i].end(), tm + start[i]);
   }
   return {ray_indices, t_mid};
 }
