@@ -77,8 +77,8 @@ def render_cup(out: Path, n_train: int, n_test: int, width: int, height: int) ->
     return out
 
 
-def train_config(data: Path, steps: int, *overrides: str) -> DictConfig:
-    return compose("train", [f"data={data}", "object=cup", "out_dir=/nonexistent", f"train.steps={steps}",
+def train_config(data: Path, steps: int, *overrides: str, obj: str = "cup") -> DictConfig:
+    return compose("train", [f"data={data}", f"object={obj}", "out_dir=/nonexistent", f"train.steps={steps}",
                              "eval.previews=0", *overrides])
 
 
