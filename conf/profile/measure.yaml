@@ -12,6 +12,10 @@ n_test: 10
 train:
   steps: 300
   rays_per_step: 1024
+  # the grid these measurements were made with; at 1024-ray steps a 64^3 grid's refreshes cost more
+  # than its fewer samples save (conf/train/default.yaml)
+  occupancy_resolution: 32
+  occupancy_update_every_step_until: 64
 eval:
   previews: 2
 experiments:

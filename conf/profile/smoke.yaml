@@ -17,7 +17,10 @@ train:
   steps: 800
   rays_per_step: 1024
   samples_per_diagonal: 128
+  # the grid measured for these sizes (the default's 64^3 grid and 16-step warm-up are sized for
+  # 4096-ray steps; conf/train/default.yaml)
   occupancy_resolution: 16
+  occupancy_update_every_step_until: 64
   checkpoint_every: 400
   field:
     levels: 8

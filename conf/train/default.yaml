@@ -37,13 +37,19 @@ extrinsics_adam_betas: [0.9, 0.99]   # the paper
 extrinsics_adam_eps: 1.0e-9          # the paper
 samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / this
 early_stop_transmittance: 1.0e-4   # samples behind this transmittance are dropped (0: keep all)
-occupancy_resolution: 32      # cells per side of the occupancy grid over the loose box
+# cells per side of the occupancy grid over the loose box. 64 (was 32): 17 % fewer samples a step
+# and better depth at the paper's 2000 x 4096 rays (the bench's cup: 164.5 against 175.3 s, depth
+# MAE 0.114 against 0.129 cm; the bluebell: IoU 94.1 against 93.5 %; docs/performance.md, sixth
+# round). Smaller batches pay more for its refreshes (8x the cells): the profiles set their own.
+occupancy_resolution: 64
 occupancy_update_every: 16    # Instant-NGP
 # ours: also after each of the first steps. Before its first update a step marches every cell
 # (~10x the samples), and while the field changes fast, frequent updates let cells pruned too
-# early come back: the bluebell's stems (300 steps x 1024 rays) reached IoU 0.52 this way against
-# 0.33 with updates at steps 2, 4, 8 and every 16, and 0.43 with a 200-step warm-up.
-occupancy_update_every_step_until: 64
+# early come back: the bluebell's stems (300 steps x 1024 rays, before positive_opacity_weight)
+# reached IoU 0.52 with 64 such steps against 0.33 with updates at steps 2, 4, 8 and every 16,
+# and 0.43 with a 200-step warm-up. 16 at 4096-ray steps (each a 64^3 refresh of 262 k points;
+# the same rays as 64 steps of 1024): the bluebell kept its stems (above).
+occupancy_update_every_step_until: 16
 occupancy_decay: 0.95         # Instant-NGP: each update decays a cell's density estimate by this
 occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacity over one step exceeds this
 mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs
