@@ -6,7 +6,8 @@ Trains OBJECT on DATASET with the default config and each group of OVERRIDES (Hy
 ``train.occupancy_resolution=64``; an empty group is the default) for STEPS steps, and at each of
 EVAL_STEPS prints a JSON line per group: the group, the step, the training seconds so far (steps
 only, not the evaluations), the mean samples a step through the field so far, and the test
-views' IoU and depth MAE.
+views' IoU and depth MAE. STEPS is the run's ``train.steps``, so the learning rate decays over
+STEPS: a 150-step run is not the first 150 steps of a 2000-step one.
 
 With several groups the trainers live in one process and take their steps in turn, one step
 each, so that the machine's drift in speed (tens of percent over half an hour here) falls on
