@@ -388,6 +388,43 @@ def test_fused_encoding_matches_the_reference(features: int, random_points: int)
     assert relative(p_fast.grad, p_ref.grad) <= 1e-5
 
 
+@pytest.mark.parametrize("log2_table_size, random_points", [(12, 5000), (12, 3), (19, 2000)])
+def test_vectorised_encoding_is_the_scalar_kernel_to_the_bit(log2_table_size: int, random_points: int):
+    """The AVX-512 forward and backward (F = 2, sixteen points in lanes) give the scalar loops'
+    results bit for bit: the same roundings in the same order. Points on cell boundaries, the
+    box's faces and corners, -0.0, a count that is not a multiple of 16 (the scalar tail), and
+    the default 2^19 tables. The backward without the points' gradient (the vectorised case) is
+    also checked against the plain PyTorch reference."""
+    from objnerf.train import fused
+
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    ext = fused.extension()
+    assert ext.vectorised() == ("avx512f" in fused.cpu_features().split()), "a build for this CPU holds the AVX-512 paths exactly when it has them"
+    config = HashGridConfig(levels=16 if log2_table_size == 19 else 8, log2_table_size=log2_table_size, features_per_level=2,
+                            base_resolution=16 if log2_table_size == 19 else 4, finest_resolution=2048 if log2_table_size == 19 else 256)
+    resolutions = config.resolutions()
+    dense = [config.level_is_dense(r) for r in resolutions]
+    assert any(dense) and not all(dense)
+    reference = HashGridReference(config)
+    with torch.no_grad():
+        reference.tables.uniform_(-1, 1)
+    rng = np.random.default_rng(4)
+    points = np.concatenate([rng.random((random_points, 3)), np.eye(3), np.ones((1, 3)), np.zeros((1, 3)),
+                             np.array([[k / 64, (k % 7) / 8, 1.0] for k in range(65)]),
+                             np.array([[-0.0, 0.5, 1 - 1 / 4096]])]).astype(np.float32)
+    points = torch.from_numpy(points)
+    tables = reference.tables.detach().contiguous()
+    vector = ext.forward(points, tables, resolutions, dense, vectorised=True)
+    scalar = ext.forward(points, tables, resolutions, dense, vectorised=False)
+    assert torch.equal(vector, scalar)
+    upstream = torch.from_numpy(rng.normal(size=vector.shape).astype(np.float32))
+    grad_vector = ext.backward(upstream, points, tables, resolutions, dense, False, vectorised=True)[0]
+    grad_scalar = ext.backward(upstream, points, tables, resolutions, dense, False, vectorised=False)[0]
+    assert torch.equal(grad_vector, grad_scalar)
+    (reference(points) * upstream).sum().backward()
+    assert float((grad_vector - reference.tables.grad).norm() / reference.tables.grad.norm()) <= 1e-5
+
+
 def _mlp_outputs_and_grads(mlp, blocks, upstream):
     """Output, input-block gradients and weight gradients of ``mlp(*blocks)``."""
     mlp.zero_grad()

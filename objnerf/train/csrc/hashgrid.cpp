@@ -14,6 +14,8 @@
 //   the N x (L F) rows directly (no transpose; 3 to 13 % faster than levels split and a transpose,
 //   the same values to the bit: docs/performance.md, fourth round).
 // - Corners are prefetched a few points ahead (for_each_cell).
+// - With AVX-512 and F = 2, sixteen points at a time in vector lanes (locate16): the forward
+//   took half the time (docs/performance.md, seventh round); bit for bit the scalar loops' results.
 // - Indices are computed in 32 bits: T is a power of two no larger than 2^24, and the low 32
 //   bits of a product depend only on the low 32 bits of its factors, so (h mod T) is exact.
 #include <torch/extension.h>
@@ -22,6 +24,9 @@
 #include <cstdint>
 #include <cstring>
 #include <vector>
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -131,10 +136,178 @@ void forward_impl(const float* x, const float* table, float* y, int64_t n, const
   }
 }
 
+#ifdef __AVX512F__
+// The forward for F = 2, sixteen points at a time in AVX-512 lanes: the scalar loop above spent
+// more than half its time computing cells, hashes and weights (with a table small enough for L1 a
+// forward took 60 % of the time it takes with the real one). Each lane computes exactly what
+// locate() and the scalar blend compute, in the same order and without fused multiply-adds, so
+// the output is the same to the bit (tests/test_train.py checks it against the scalar path).
+// The 8-byte entries (two float features) are gathered as doubles, 8 points per gather.
+struct Lanes {
+  __m512i index[8];
+  __m512 weight[8];
+};
+
+inline void locate16(const float* xs, const float* ys, const float* zs, const Level& level, uint32_t table_mask, Lanes& out) {
+  const __m512 resolution = _mm512_set1_ps(static_cast<float>(level.resolution));
+  const __m512 top = _mm512_set1_ps(static_cast<float>(level.resolution - 1));
+  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
+  __m512i base[3];
+  __m512 frac[3], rest[3];
+  const float* axes[3] = {xs, ys, zs};
+  for (int a = 0; a < 3; ++a) {
+    const __m512 scaled = _mm512_mul_ps(_mm512_loadu_ps(axes[a]), resolution);
+    const __m512 floored = _mm512_roundscale_ps(scaled, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    // operand order as std::min(std::max(v, 0), top): max_ps(a, b) is a > b ? a : b
+    const __m512 lower = _mm512_min_ps(top, _mm512_max_ps(zero, floored));
+    base[a] = _mm512_cvttps_epi32(lower);
+    frac[a] = _mm512_sub_ps(scaled, lower);
+    rest[a] = _mm512_sub_ps(one, frac[a]);
+  }
+  const __m512i unit = _mm512_set1_epi32(1);
+  const __m512i side = _mm512_set1_epi32(static_cast<int>(level.resolution + 1));
+  const __m512i prime_y = _mm512_set1_epi32(static_cast<int>(PRIME_Y)), prime_z = _mm512_set1_epi32(static_cast<int>(PRIME_Z));
+  const __m512i mask = _mm512_set1_epi32(static_cast<int>(table_mask));
+  for (int c = 0; c < 8; ++c) {
+    const __m512i i = (c & 1) ? _mm512_add_epi32(base[0], unit) : base[0];
+    const __m512i j = ((c >> 1) & 1) ? _mm512_add_epi32(base[1], unit) : base[1];
+    const __m512i k = ((c >> 2) & 1) ? _mm512_add_epi32(base[2], unit) : base[2];
+    out.index[c] = level.dense
+        ? _mm512_add_epi32(i, _mm512_mullo_epi32(side, _mm512_add_epi32(j, _mm512_mullo_epi32(side, k))))
+        : _mm512_and_si512(_mm512_xor_si512(_mm512_xor_si512(i, _mm512_mullo_epi32(j, prime_y)), _mm512_mullo_epi32(k, prime_z)), mask);
+    const __m512 wx = (c & 1) ? frac[0] : rest[0];
+    const __m512 wy = ((c >> 1) & 1) ? frac[1] : rest[1];
+    const __m512 wz = ((c >> 2) & 1) ? frac[2] : rest[2];
+    out.weight[c] = _mm512_mul_ps(_mm512_mul_ps(wx, wy), wz);
+  }
+}
+
+// One level of the forward for `count` points of a chunk (SoA coordinates xs, ys, zs), writing
+// their two features at out + p * width; the last count % 16 go through the scalar code.
+void forward_level_f2_avx512(const float* xs, const float* ys, const float* zs, const float* x_rows, int64_t count,
+                             const Level& level, uint32_t mask, const float* level_table, float* out, int64_t width) {
+  // lane p of a half takes weight p (permutes [0,0,1,1,...]); rows are width floats = width / 2 doubles apart
+  const __m512i low_pairs = _mm512_set_epi32(7, 7, 6, 6, 5, 5, 4, 4, 3, 3, 2, 2, 1, 1, 0, 0);
+  const __m512i high_pairs = _mm512_add_epi32(low_pairs, _mm512_set1_epi32(8));
+  const __m256i row_step = _mm256_mullo_epi32(_mm256_set_epi32(7, 6, 5, 4, 3, 2, 1, 0), _mm256_set1_epi32(static_cast<int>(width / 2)));
+  const double* entries = reinterpret_cast<const double*>(level_table);
+  Lanes lanes;
+  int64_t p = 0;
+  for (; p + 16 <= count; p += 16) {
+    locate16(xs + p, ys + p, zs + p, level, mask, lanes);
+    __m512 low = _mm512_setzero_ps(), high = _mm512_setzero_ps();
+    for (int c = 0; c < 8; ++c) {
+      const __m512 g_low = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_castsi512_si256(lanes.index[c]), entries, 8));
+      const __m512 g_high = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_extracti64x4_epi64(lanes.index[c], 1), entries, 8));
+      low = _mm512_add_ps(low, _mm512_mul_ps(_mm512_permutexvar_ps(low_pairs, lanes.weight[c]), g_low));
+      high = _mm512_add_ps(high, _mm512_mul_ps(_mm512_permutexvar_ps(high_pairs, lanes.weight[c]), g_high));
+    }
+    double* target = reinterpret_cast<double*>(out + p * width);
+    _mm512_i32scatter_pd(target, row_step, _mm512_castps_pd(low), 8);
+    _mm512_i32scatter_pd(target + 8 * (width / 2), row_step, _mm512_castps_pd(high), 8);
+  }
+  for (; p < count; ++p) {
+    Cell cell;
+    locate(x_rows + 3 * p, level, mask, cell);
+    float* target = out + p * width;
+    target[0] = target[1] = 0.0f;
+    for (int c = 0; c < 8; ++c) {
+      const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * 2;
+      target[0] += cell.weight[c] * entry[0];
+      target[1] += cell.weight[c] * entry[1];
+    }
+  }
+}
+
+void forward_f2_avx512(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
+                       int64_t table_size) {
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const int64_t width = n_levels * 2;
+  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
+#pragma omp parallel
+  {
+    std::vector<float> soa(3 * CHUNK);
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
+      const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
+      float *xs = soa.data(), *ys = xs + CHUNK, *zs = ys + CHUNK;
+      for (int64_t p = 0; p < count; ++p) {
+        xs[p] = x[3 * (first + p)];
+        ys[p] = x[3 * (first + p) + 1];
+        zs[p] = x[3 * (first + p) + 2];
+      }
+      for (int64_t l = 0; l < n_levels; ++l) {
+        forward_level_f2_avx512(xs, ys, zs, x + 3 * first, count, levels[l], mask, table + l * table_size * 2,
+                                y + first * width + l * 2, width);
+      }
+    }
+  }
+}
+#endif
+
+#ifdef __AVX512F__
+// One level of the backward for F = 2 without the points' gradient: cells, hashes and weights
+// sixteen points at a time (locate16), the products weight x upstream in lanes, then the adds
+// into the entries one by one, in the scalar loop's order (points, then corners), so the sums
+// are the same to the bit.
+void backward_level_f2_avx512(const float* x, const float* upstream, float* level_grad, int64_t n, const Level& level,
+                              uint32_t mask) {
+  // upstream rows (g0, g1) of 16 points -> g0 lanes and g1 lanes
+  const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+  const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+  const double* entries = reinterpret_cast<const double*>(level_grad);
+  const int64_t blocks = n / 16;
+  // block b + 1 is located while block b is added, and its entries prefetched: the adds are
+  // read-modify-writes of lines that are mostly not in cache
+  alignas(64) float coords[3][16];
+  alignas(64) uint32_t index[2][8][16];
+  Lanes lanes[2];
+  auto locate_block = [&](int64_t b, int slot) {
+    for (int q = 0; q < 16; ++q)
+      for (int a = 0; a < 3; ++a) coords[a][q] = x[3 * (16 * b + q) + a];
+    locate16(coords[0], coords[1], coords[2], level, mask, lanes[slot]);
+    for (int c = 0; c < 8; ++c) _mm512_store_si512(index[slot][c], lanes[slot].index[c]);
+    for (int c = 0; c < 8; c += 2)  // corners c and c + 1 mostly share a line
+      for (int q = 0; q < 16; ++q) __builtin_prefetch(entries + index[slot][c][q], 1);
+  };
+  if (blocks > 0) locate_block(0, 0);
+  alignas(64) float product[8][2][16];
+  for (int64_t b = 0; b < blocks; ++b) {
+    const int slot = static_cast<int>(b & 1);
+    if (b + 1 < blocks) locate_block(b + 1, slot ^ 1);
+    const float* g = upstream + 32 * b;
+    const __m512 first = _mm512_loadu_ps(g), second = _mm512_loadu_ps(g + 16);
+    const __m512 g0 = _mm512_permutex2var_ps(first, even, second), g1 = _mm512_permutex2var_ps(first, odd, second);
+    for (int c = 0; c < 8; ++c) {
+      _mm512_store_ps(product[c][0], _mm512_mul_ps(lanes[slot].weight[c], g0));
+      _mm512_store_ps(product[c][1], _mm512_mul_ps(lanes[slot].weight[c], g1));
+    }
+    for (int q = 0; q < 16; ++q) {
+      for (int c = 0; c < 8; ++c) {
+        float* entry = level_grad + static_cast<int64_t>(index[slot][c][q]) * 2;
+        entry[0] += product[c][0][q];
+        entry[1] += product[c][1][q];
+      }
+    }
+  }
+  for (int64_t p = 16 * blocks; p < n; ++p) {
+    Cell cell;
+    locate(x + 3 * p, level, mask, cell);
+    const float* g = upstream + 2 * p;
+    for (int c = 0; c < 8; ++c) {
+      float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * 2;
+      entry[0] += cell.weight[c] * g[0];
+      entry[1] += cell.weight[c] * g[1];
+    }
+  }
+}
+#endif
+
 // g_level_major: the upstream gradient as L x N x F.
 template <int F>
 void backward_impl(const float* x, const float* g_level_major, const float* table, float* grad_table, float* grad_points_by_level,
-                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime) {
+                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime, bool vectorised) {
   const int64_t f = F > 0 ? F : f_runtime;
   const int64_t n_levels = static_cast<int64_t>(levels.size());
   const uint32_t mask = static_cast<uint32_t>(table_size - 1);
@@ -145,6 +318,12 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
     const float* level_table = table + l * table_size * f;
     const float* upstream_level = g_level_major + l * n * f;
     float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
+#ifdef __AVX512F__
+    if (vectorised && F == 2 && gp == nullptr) {
+      backward_level_f2_avx512(x, upstream_level, level_grad, n, levels[l], mask);
+      continue;
+    }
+#endif
     const float resolution = static_cast<float>(levels[l].resolution);
     for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
       const float* upstream = upstream_level + p * f;
@@ -189,13 +368,30 @@ void rows_to_level_major(const float* rows, float* level_major, int64_t n, int64
 
 }  // namespace
 
+// Whether this build holds the AVX-512 paths (compiled with -march=native on a CPU that has it).
+bool hashgrid_vectorised() {
+#ifdef __AVX512F__
+  return true;
+#else
+  return false;
+#endif
+}
+
+// vectorised: the AVX-512 path where it applies (F = 2, compiled for AVX-512); false: the scalar
+// loop (the tests compare the two, bit for bit).
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
-                               std::vector<bool> dense) {
+                               std::vector<bool> dense, bool vectorised) {
   check_inputs(points, tables, resolutions.size());
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), table_size = tables.size(1), f = tables.size(2);
   const int64_t n_levels = static_cast<int64_t>(levels.size());
   auto rows = torch::empty({n, n_levels * f}, points.options());
+#ifdef __AVX512F__
+  if (vectorised && f == 2) {
+    forward_f2_avx512(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size);
+    return rows;
+  }
+#endif
   if (f == 2) {
     forward_impl<2>(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size, f);
   } else {
@@ -207,7 +403,7 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
 // Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             bool want_point_grad) {
+                                             bool want_point_grad, bool vectorised) {
   check_inputs(points, tables, resolutions.size());
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
@@ -222,10 +418,10 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
   if (f == 2) {
     backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f);
+                     gpl, n, levels, table_size, f, vectorised);
   } else {
     backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f);
+                     gpl, n, levels, table_size, f, vectorised);
   }
   return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
 }

@@ -3,10 +3,11 @@
 #include <vector>
 
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
-                               std::vector<bool> dense);
+                               std::vector<bool> dense, bool vectorised);
+bool hashgrid_vectorised();
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             bool want_point_grad);
+                                             bool want_point_grad, bool vectorised);
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution);
@@ -14,8 +15,12 @@ torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles)
 std::vector<bool> flush_subnormals_everywhere(bool on);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP)");
-  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP)");
+  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
+        py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("vectorised") = true);
+  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
+        py::arg("grad_out"), py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
+        py::arg("want_point_grad"), py::arg("vectorised") = true);
+  m.def("vectorised", &hashgrid_vectorised, "whether the hash grid's AVX-512 paths were compiled in");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
   m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
         "set (or clear) flush-to-zero and denormals-are-zero in every OpenMP thread; which threads had them");
