@@ -393,8 +393,9 @@ def test_vectorised_encoding_is_the_scalar_kernel_to_the_bit(log2_table_size: in
     """The AVX-512 forward and backward (F = 2, sixteen points in lanes) give the scalar loops'
     results bit for bit: the same roundings in the same order. Points on cell boundaries, the
     box's faces and corners, -0.0, a count that is not a multiple of 16 (the scalar tail), and
-    the default 2^19 tables. The backward without the points' gradient (the vectorised case) is
-    also checked against the plain PyTorch reference."""
+    the default 2^19 tables; the backward with and without the points' gradient. The tables'
+    gradient is also checked against the plain PyTorch reference (the test above checks the
+    points' gradient against it)."""
     from objnerf.train import fused
 
     assert fused.available(), "the fused extension must build here (make builds it at install time)"
@@ -421,6 +422,11 @@ def test_vectorised_encoding_is_the_scalar_kernel_to_the_bit(log2_table_size: in
     grad_vector = ext.backward(upstream, points, tables, resolutions, dense, False, vectorised=True)[0]
     grad_scalar = ext.backward(upstream, points, tables, resolutions, dense, False, vectorised=False)[0]
     assert torch.equal(grad_vector, grad_scalar)
+    # with the points' gradient too (pose optimisation)
+    both_vector = ext.backward(upstream, points, tables, resolutions, dense, True, vectorised=True)
+    both_scalar = ext.backward(upstream, points, tables, resolutions, dense, True, vectorised=False)
+    assert torch.equal(both_vector[0], grad_scalar) and torch.equal(both_vector[1], both_scalar[1])
+    assert float(both_scalar[1].abs().max()) > 0
     (reference(points) * upstream).sum().backward()
     assert float((grad_vector - reference.tables.grad).norm() / reference.tables.grad.norm()) <= 1e-5
 

@@ -136,6 +136,35 @@ void forward_impl(const float* x, const float* table, float* y, int64_t n, const
   }
 }
 
+// The backward of one point at one level: its corners' entries of level_grad get weight x
+// upstream, and with gp set, the point's gradient gp[0..2] at this level.
+inline void backward_point(const Cell& cell, const float* upstream, float* level_grad, const float* level_table, float* gp,
+                           float resolution, int64_t f) {
+  for (int c = 0; c < 8; ++c) {
+    float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * f;
+    for (int64_t k = 0; k < f; ++k) entry[k] += cell.weight[c] * upstream[k];
+  }
+  if (gp == nullptr) return;
+  // d/dx_a sum_c w_c <f_c, g> with dw_c/dfrac_a = (+-1) prod_{b != a} w_b and dfrac_a/dx_a = N
+  float dot[8];
+  for (int c = 0; c < 8; ++c) {
+    const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
+    dot[c] = 0.0f;
+    for (int64_t k = 0; k < f; ++k) dot[c] += entry[k] * upstream[k];
+  }
+  for (int a = 0; a < 3; ++a) {
+    float total = 0.0f;
+    for (int c = 0; c < 8; ++c) {
+      float partial = ((c >> a) & 1) ? 1.0f : -1.0f;
+      for (int b = 0; b < 3; ++b) {
+        if (b != a) partial *= ((c >> b) & 1) ? cell.frac[b] : 1.0f - cell.frac[b];
+      }
+      total += partial * dot[c];
+    }
+    gp[a] = total * resolution;
+  }
+}
+
 #ifdef __AVX512F__
 // The forward for F = 2, sixteen points at a time in AVX-512 lanes: the scalar loop above spent
 // more than half its time computing cells, hashes and weights (with a table small enough for L1 a
@@ -146,6 +175,7 @@ void forward_impl(const float* x, const float* table, float* y, int64_t n, const
 struct Lanes {
   __m512i index[8];
   __m512 weight[8];
+  __m512 frac[3], rest[3];  // per axis: the point's place in its cell, and 1 minus it
 };
 
 inline void locate16(const float* xs, const float* ys, const float* zs, const Level& level, uint32_t table_mask, Lanes& out) {
@@ -153,7 +183,8 @@ inline void locate16(const float* xs, const float* ys, const float* zs, const Le
   const __m512 top = _mm512_set1_ps(static_cast<float>(level.resolution - 1));
   const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
   __m512i base[3];
-  __m512 frac[3], rest[3];
+  __m512* frac = out.frac;
+  __m512* rest = out.rest;
   const float* axes[3] = {xs, ys, zs};
   for (int a = 0; a < 3; ++a) {
     const __m512 scaled = _mm512_mul_ps(_mm512_loadu_ps(axes[a]), resolution);
@@ -247,16 +278,46 @@ void forward_f2_avx512(const float* x, const float* table, float* y, int64_t n, 
 #endif
 
 #ifdef __AVX512F__
-// One level of the backward for F = 2 without the points' gradient: cells, hashes and weights
-// sixteen points at a time (locate16), the products weight x upstream in lanes, then the adds
-// into the entries one by one, in the scalar loop's order (points, then corners), so the sums
-// are the same to the bit.
-void backward_level_f2_avx512(const float* x, const float* upstream, float* level_grad, int64_t n, const Level& level,
-                              uint32_t mask) {
+// The points' gradients at one level for sixteen points (backward_point's, lane by lane, in
+// its order): dot_c = <entry_c, g>, gp_a = N sum_c (+-1) prod_{b != a} w_b dot_c. Writes the
+// sixteen points' rows of three at gp.
+void point_gradients16(const Lanes& lanes, __m512 g0, __m512 g1, const float* level_table, uint32_t resolution, float* gp) {
+  const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+  const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+  const double* values = reinterpret_cast<const double*>(level_table);
+  const __m512 zero = _mm512_setzero_ps(), plus = _mm512_set1_ps(1.0f), minus = _mm512_set1_ps(-1.0f);
+  __m512 total[3] = {zero, zero, zero};
+  for (int c = 0; c < 8; ++c) {
+    const __m512 low = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_castsi512_si256(lanes.index[c]), values, 8));
+    const __m512 high = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_extracti64x4_epi64(lanes.index[c], 1), values, 8));
+    const __m512 e0 = _mm512_permutex2var_ps(low, even, high), e1 = _mm512_permutex2var_ps(low, odd, high);
+    const __m512 dot = _mm512_add_ps(_mm512_add_ps(zero, _mm512_mul_ps(e0, g0)), _mm512_mul_ps(e1, g1));
+    for (int a = 0; a < 3; ++a) {
+      __m512 partial = ((c >> a) & 1) ? plus : minus;
+      for (int b = 0; b < 3; ++b) {
+        if (b != a) partial = _mm512_mul_ps(partial, ((c >> b) & 1) ? lanes.frac[b] : lanes.rest[b]);
+      }
+      total[a] = _mm512_add_ps(total[a], _mm512_mul_ps(partial, dot));
+    }
+  }
+  const __m512 n = _mm512_set1_ps(static_cast<float>(resolution));
+  alignas(64) float rows[3][16];
+  for (int a = 0; a < 3; ++a) _mm512_store_ps(rows[a], _mm512_mul_ps(total[a], n));
+  for (int q = 0; q < 16; ++q)
+    for (int a = 0; a < 3; ++a) gp[3 * q + a] = rows[a][q];
+}
+
+// One level of the backward for F = 2 (with gp set, also the points' gradient): cells, hashes
+// and weights sixteen points at a time (locate16), the products weight x upstream in lanes, then
+// the adds into the entries one by one, in the scalar loop's order (points, then corners), so the
+// sums are the same to the bit.
+void backward_level_f2_avx512(const float* x, const float* upstream, float* level_grad, const float* level_table, float* gp,
+                              int64_t n, const Level& level, uint32_t mask) {
   // upstream rows (g0, g1) of 16 points -> g0 lanes and g1 lanes
   const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
   const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
   const double* entries = reinterpret_cast<const double*>(level_grad);
+  const double* values = reinterpret_cast<const double*>(level_table);
   const int64_t blocks = n / 16;
   // block b + 1 is located while block b is added, and its entries prefetched: the adds are
   // read-modify-writes of lines that are mostly not in cache
@@ -270,6 +331,9 @@ void backward_level_f2_avx512(const float* x, const float* upstream, float* leve
     for (int c = 0; c < 8; ++c) _mm512_store_si512(index[slot][c], lanes[slot].index[c]);
     for (int c = 0; c < 8; c += 2)  // corners c and c + 1 mostly share a line
       for (int q = 0; q < 16; ++q) __builtin_prefetch(entries + index[slot][c][q], 1);
+    if (gp != nullptr)  // the points' gradients read the table's entries too
+      for (int c = 0; c < 8; c += 2)
+        for (int q = 0; q < 16; ++q) __builtin_prefetch(values + index[slot][c][q]);
   };
   if (blocks > 0) locate_block(0, 0);
   alignas(64) float product[8][2][16];
@@ -290,16 +354,13 @@ void backward_level_f2_avx512(const float* x, const float* upstream, float* leve
         entry[1] += product[c][1][q];
       }
     }
+    if (gp != nullptr) point_gradients16(lanes[slot], g0, g1, level_table, level.resolution, gp + 3 * 16 * b);
   }
   for (int64_t p = 16 * blocks; p < n; ++p) {
     Cell cell;
     locate(x + 3 * p, level, mask, cell);
-    const float* g = upstream + 2 * p;
-    for (int c = 0; c < 8; ++c) {
-      float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * 2;
-      entry[0] += cell.weight[c] * g[0];
-      entry[1] += cell.weight[c] * g[1];
-    }
+    backward_point(cell, upstream + 2 * p, level_grad, level_table, gp != nullptr ? gp + 3 * p : nullptr,
+                   static_cast<float>(level.resolution), 2);
   }
 }
 #endif
@@ -319,37 +380,14 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
     const float* upstream_level = g_level_major + l * n * f;
     float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
 #ifdef __AVX512F__
-    if (vectorised && F == 2 && gp == nullptr) {
-      backward_level_f2_avx512(x, upstream_level, level_grad, n, levels[l], mask);
+    if (vectorised && F == 2) {
+      backward_level_f2_avx512(x, upstream_level, level_grad, level_table, gp, n, levels[l], mask);
       continue;
     }
 #endif
     const float resolution = static_cast<float>(levels[l].resolution);
     for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
-      const float* upstream = upstream_level + p * f;
-      for (int c = 0; c < 8; ++c) {
-        float* entry = level_grad + static_cast<int64_t>(cell.index[c]) * f;
-        for (int64_t k = 0; k < f; ++k) entry[k] += cell.weight[c] * upstream[k];
-      }
-      if (gp == nullptr) return;
-      // d/dx_a sum_c w_c <f_c, g> with dw_c/dfrac_a = (+-1) prod_{b != a} w_b and dfrac_a/dx_a = N
-      float dot[8];
-      for (int c = 0; c < 8; ++c) {
-        const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
-        dot[c] = 0.0f;
-        for (int64_t k = 0; k < f; ++k) dot[c] += entry[k] * upstream[k];
-      }
-      for (int a = 0; a < 3; ++a) {
-        float total = 0.0f;
-        for (int c = 0; c < 8; ++c) {
-          float partial = ((c >> a) & 1) ? 1.0f : -1.0f;
-          for (int b = 0; b < 3; ++b) {
-            if (b != a) partial *= ((c >> b) & 1) ? cell.frac[b] : 1.0f - cell.frac[b];
-          }
-          total += partial * dot[c];
-        }
-        gp[3 * p + a] = total * resolution;
-      }
+      backward_point(cell, upstream_level + p * f, level_grad, level_table, gp != nullptr ? gp + 3 * p : nullptr, resolution, f);
     });
   }
 }
