@@ -151,7 +151,7 @@ class OccupancyGrid(nn.Module):
 
 def march_steps(t_near: torch.Tensor, t_far: torch.Tensor, step: float, max_samples: int) -> int:
     """Steps to take on every ray of a batch: enough for its longest ray, at most ``max_samples``."""
-    span = float((t_far - t_near).max()) if len(t_near) else 0.0
+    span = float((t_far - t_near).detach().max()) if len(t_near) else 0.0  # no grad: a count of steps
     return max(1, min(max_samples, int(math.ceil(span / step))))
 
 
