@@ -275,9 +275,7 @@ void forward_f2_avx512(const float* x, const float* table, float* y, int64_t n, 
     }
   }
 }
-#endif
 
-#ifdef __AVX512F__
 // The points' gradients at one level for sixteen points (backward_point's, lane by lane, in
 // its order): dot_c = <entry_c, g>, gp_a = N sum_c (+-1) prod_{b != a} w_b dot_c. Writes the
 // sixteen points' rows of three at gp.
