@@ -103,6 +103,15 @@ void for_each_cell(const float* x, int64_t n, const Level& level, uint32_t mask,
   }
 }
 
+// The forward of one point at one level: its f features, blended from its cell's corners.
+inline void forward_point(const Cell& cell, const float* level_table, float* target, int64_t f) {
+  for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
+  for (int c = 0; c < 8; ++c) {
+    const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
+    for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
+  }
+}
+
 // F is a template parameter so that the common F = 2 unrolls; F = 0 means "read it at run time".
 // Writes y as N x (L F) rows. Threads split the points in chunks, each chunk going through every
 // level while its rows (CHUNK x L F floats, 256 KB) stay in L2; so no two threads write one line,
@@ -125,12 +134,7 @@ void forward_impl(const float* x, const float* table, float* y, int64_t n, const
       const float* level_table = table + l * table_size * f;
       float* out = y + first * width + l * f;
       for_each_cell(x + 3 * first, count, levels[l], mask, level_table, f, [&](int64_t p, const Cell& cell) {
-        float* target = out + p * width;
-        for (int64_t k = 0; k < f; ++k) target[k] = 0.0f;
-        for (int c = 0; c < 8; ++c) {
-          const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * f;
-          for (int64_t k = 0; k < f; ++k) target[k] += cell.weight[c] * entry[k];
-        }
+        forward_point(cell, level_table, out + p * width, f);
       });
     }
   }
@@ -240,13 +244,7 @@ void forward_level_f2_avx512(const float* xs, const float* ys, const float* zs, 
   for (; p < count; ++p) {
     Cell cell;
     locate(x_rows + 3 * p, level, mask, cell);
-    float* target = out + p * width;
-    target[0] = target[1] = 0.0f;
-    for (int c = 0; c < 8; ++c) {
-      const float* entry = level_table + static_cast<int64_t>(cell.index[c]) * 2;
-      target[0] += cell.weight[c] * entry[0];
-      target[1] += cell.weight[c] * entry[1];
-    }
+    forward_point(cell, level_table, out + p * width, 2);
   }
 }
 
