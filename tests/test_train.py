@@ -464,34 +464,92 @@ def test_mlp_explicit_backward_in_float64_against_autograd():
     assert view.grad is None and torch.allclose(features.grad, got[1])
 
 
-def test_mlp_in_bfloat16_against_a_float64_emulation():
-    """The bfloat16 MLP against the same equations in float64 with the same values rounded to
-    bfloat16 (each layer's input, output and weights; the gradients as they are stored). Against
+@pytest.mark.parametrize("kernel", ["amx", "onednn"])
+def test_mlp_in_bfloat16_against_a_float64_emulation(kernel: str):
+    """Each bfloat16 MLP path against the same equations in float64 with the same values rounded
+    to bfloat16: each layer's input and weights and each gradient flowing into a layer; on the
+    oneDNN path also the output and the weights' gradients, which its products write in
+    bfloat16 (the AMX kernel returns them in float32, so it is held 50 times closer). Against
     exact float64 the gradients differ by a few percent: pre-activations within bfloat16 rounding
     of zero flip their ReLU."""
-    from objnerf.train.mlp import BiasFreeMLP
+    from objnerf.train import fused
+    from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here
+
+    # a build for this CPU holds the kernel exactly when the CPU has the tiles (Linux grants them)
+    assert amx_mlp_here() == (fused.available() and "amx_bf16" in fused.cpu_features().split())
+    if kernel == "amx" and not amx_mlp_here():
+        with pytest.raises(ValueError, match="AMX"):
+            BiasFreeMLP([31, 64, 64, 3], torch.bfloat16, bfloat16_kernel="amx")
+        return
 
     def bf16(t):
         return t.to(torch.bfloat16).double()
 
+    stored = bf16 if kernel == "onednn" else (lambda t: t)  # how outputs and weight gradients come back
     torch.manual_seed(0)
-    mlp = BiasFreeMLP([31, 64, 64, 3], torch.bfloat16)
+    mlp = BiasFreeMLP([31, 64, 64, 3], torch.bfloat16, bfloat16_kernel=kernel)
     x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
-    got = _mlp_outputs_and_grads(mlp, [x], upstream)
+    got = _mlp_outputs_and_grads(mlp, [x[:, :15], x[:, 15:]], upstream)
 
     weights = [bf16(m.weight.detach()) for m in mlp if isinstance(m, torch.nn.Linear)]
     hidden = [bf16(x)]
     for w in weights[:-1]:
         hidden.append(bf16(torch.relu(hidden[-1] @ w.T)))
-    out = bf16(hidden[-1] @ weights[-1].T)
+    out = stored(hidden[-1] @ weights[-1].T)
     grad, grad_weights = bf16(upstream), [None] * 3
     for layer in (2, 1, 0):
-        grad_weights[layer] = bf16(grad.T @ hidden[layer])
-        grad = bf16(grad @ weights[layer])
+        grad_weights[layer] = stored(grad.T @ hidden[layer])
+        grad = grad @ weights[layer]
         if layer:
-            grad = grad * (hidden[layer] > 0)
-    for g, e in zip(got, [out, grad] + grad_weights):
-        assert float((g.double() - e).norm() / e.norm()) <= 1e-3
+            grad = bf16(grad) * (hidden[layer] > 0)
+    grad = stored(grad)
+    tolerance = 1e-3 if kernel == "onednn" else 2e-5
+    for g, e in zip(got, [out, grad[:, :15], grad[:, 15:]] + grad_weights):
+        assert float((g.double() - e).norm() / e.norm()) <= tolerance
+
+
+def test_the_amx_mlp_on_odd_shapes_and_row_counts():
+    """The AMX kernel pads widths to 16 and rows to blocks of 128 itself: widths that are not
+    multiples of 16, a single row, a row count one past a block, and the input's gradient left
+    out, against a float64 emulation (as above)."""
+    from objnerf.train import fused
+    from objnerf.train.mlp import amx_mlp_here
+
+    if not amx_mlp_here():
+        with pytest.raises(RuntimeError, match="AMX"):
+            fused.extension().mlp_forward(torch.zeros(1, 4), [torch.zeros(4, 4, dtype=torch.bfloat16)])
+        return
+    ext = fused.extension()
+
+    def bf16(t):
+        return t.to(torch.bfloat16).double()
+
+    torch.manual_seed(1)
+    for widths, rows in [([5, 16, 7], 129), ([32, 64, 16], 1), ([17, 33, 64, 1], 300), ([64, 64], 128)]:
+        weights = [torch.randn(o, i) / i ** 0.5 for i, o in zip(widths[:-1], widths[1:])]
+        x, upstream = torch.randn(rows, widths[0]), torch.randn(rows, widths[-1])
+        w = [bf16(m) for m in weights]
+        hidden = [bf16(x)]
+        for m in w[:-1]:
+            hidden.append(bf16(torch.relu(hidden[-1] @ m.T)))
+        grad, grad_weights = bf16(upstream), [None] * len(w)
+        for layer in reversed(range(len(w))):
+            grad_weights[layer] = grad.T @ hidden[layer]
+            grad = grad @ w[layer]
+            if layer:
+                grad = bf16(grad) * (hidden[layer] > 0)
+        bf = [m.to(torch.bfloat16) for m in weights]
+        out = ext.mlp_forward(x, bf)
+        grad_x, *got_weights = ext.mlp_backward(x, bf, upstream, True)
+        without_x = ext.mlp_backward(x, bf, upstream, False)
+        assert without_x[0] is None and all(torch.equal(a, b) for a, b in zip(without_x[1:], got_weights))
+        for g, e in zip([out, grad_x, *got_weights], [hidden[-1] @ w[-1].T, grad, *grad_weights]):
+            assert g.dtype == torch.float32 and g.shape == e.shape
+            assert float((g.double() - e).norm() / e.norm()) <= 2e-5, (widths, rows)
+    with pytest.raises(RuntimeError, match="widths must be 1 to 64"):
+        ext.mlp_forward(torch.zeros(3, 65), [torch.zeros(4, 65, dtype=torch.bfloat16)])
+    with pytest.raises(RuntimeError, match="takes 5 inputs"):
+        ext.mlp_forward(torch.zeros(3, 4), [torch.zeros(4, 5, dtype=torch.bfloat16)])
 
 
 def test_reusing_the_density_pass_changes_nothing():

@@ -1,5 +1,6 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
-(``csrc/marching.cpp``) and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``),
+(``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them;
+``objnerf/train/mlp.py`` uses it) and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``),
 compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
 (``make`` builds them at install time; a missing build is compiled on first use, about a
 minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
@@ -29,7 +30,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "subnormals.cpp", "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "subnormals.cpp", "module.cpp")]
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does

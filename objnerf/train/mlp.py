@@ -10,10 +10,17 @@ and, with ``g_L = dLoss/d output``:
 
     dLoss/dW_l = g_l^T h_{l-1},   g_{l-1} = (g_l W_l) * [h_{l-1} > 0]   (l > 1; g_0 = g_1 W_1)
 
-In bfloat16 the products accumulate in float32 inside oneDNN; what is rounded to bfloat16 is
-each layer's input, output and weights (8 significant bits, as tiny-cuda-nn's half precision
-rounds to 11). The output and the gradients returned are float32. Master weights, gradients and
-the optimiser stay float32.
+In bfloat16 the products accumulate in float32; what is rounded to bfloat16 is each layer's
+input and weights, and each gradient flowing back into a layer (8 significant bits, as
+tiny-cuda-nn's half precision rounds to 11). Master weights, gradients and the optimiser stay
+float32. Two bfloat16 paths:
+
+- ``amx`` (the default where it is built): the fused kernel ``csrc/mlp.cpp`` takes a block of
+  128 rows through every layer on AMX tiles while it is in cache, and its backward computes the
+  block's hidden layers again instead of keeping them (tiny-cuda-nn's fully fused MLP). The
+  output and every gradient it returns are float32.
+- ``onednn``: one oneDNN product per layer, the hidden layers kept for the backward; the output
+  and the gradients are rounded to bfloat16 as well (its products write bfloat16).
 
 >>> torch.manual_seed(0) and None
 >>> mlp = BiasFreeMLP([4, 8, 2], compute_dtype=torch.float64)
@@ -25,16 +32,28 @@ True
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+BFLOAT16_KERNELS = ("amx", "onednn")
 
 
 def fast_bfloat16_here() -> bool:
     """Whether this CPU multiplies bfloat16 matrices in hardware (AMX tiles, through oneDNN)."""
     check = getattr(torch.cpu, "_is_amx_tile_supported", None)
     return bool(check and check() and torch.backends.mkldnn.is_available())
+
+
+@functools.cache
+def amx_mlp_here() -> bool:
+    """Whether the fused AMX MLP kernel (``csrc/mlp.cpp``) is built here and the CPU and OS allow
+    its tiles."""
+    from objnerf.train import fused
+
+    return fused.available() and bool(fused.extension().mlp_amx())
 
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -97,7 +116,8 @@ def _padded_rows_of(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
 @dataclass
 class MLPActivations:
     """A forward pass kept for reuse: each layer's input ``h_0 .. h_{L-1}`` (compute dtype, zero
-    rows padded to :func:`padded_rows`) and the output (``n`` rows)."""
+    rows padded to :func:`padded_rows`; none from the AMX kernel, whose backward computes them
+    again) and the output (``n`` rows)."""
 
     hidden: list[torch.Tensor]
     output: torch.Tensor
@@ -119,6 +139,51 @@ def forward_activations(inputs: list[torch.Tensor], weights: list[torch.Tensor],
     out = (hidden[-1] @ weights[-1].T)[:len(inputs[0])]
     # float32 out of bfloat16 products: the output feeds exp and sigmoid
     return MLPActivations(hidden, out.to(torch.promote_types(inputs[0].dtype, torch.float32)))
+
+
+def _side_by_side(inputs: list[torch.Tensor]) -> torch.Tensor:
+    """The column blocks as one contiguous float32 matrix (the AMX kernel's input)."""
+    x = torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0]
+    return x.float().contiguous()
+
+
+def amx_forward(inputs: list[torch.Tensor], weights: list[torch.Tensor]) -> MLPActivations:
+    """The forward pass through the fused AMX kernel: only the output is kept (its backward
+    computes the hidden layers again)."""
+    from objnerf.train import fused
+
+    bf16 = [w.to(torch.bfloat16) for w in weights]
+    return MLPActivations([], fused.extension().mlp_forward(_side_by_side(inputs), bf16))
+
+
+class _AMXMLPFunction(torch.autograd.Function):
+    """Inputs: ``reuse`` (this very forward, made earlier without grad), the number of input
+    blocks, the blocks, the weights (float32 masters; the kernel takes them in bfloat16)."""
+
+    @staticmethod
+    def forward(ctx, reuse, n_inputs, *tensors):
+        from objnerf.train import fused
+
+        inputs = list(tensors[:n_inputs])
+        x = _side_by_side(inputs)
+        weights = [w.to(torch.bfloat16) for w in tensors[n_inputs:]]
+        out = reuse.output if reuse is not None else fused.extension().mlp_forward(x, weights)
+        ctx.save_for_backward(x, *weights)
+        ctx.input_blocks = [(t.shape[1], t.dtype) for t in inputs]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        from objnerf.train import fused
+
+        x, *weights = ctx.saved_tensors
+        input_needs_grad = ctx.needs_input_grad[2:2 + len(ctx.input_blocks)]
+        grad_x, *grad_weights = fused.extension().mlp_backward(x, weights, grad_out.float(), any(input_needs_grad))
+        grad_inputs, column = [], 0
+        for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
+            grad_inputs.append(grad_x[:, column:column + width].to(dtype) if needed else None)
+            column += width
+        return (None, None, *grad_inputs, *grad_weights)
 
 
 class _BiasFreeMLPFunction(torch.autograd.Function):
@@ -160,12 +225,14 @@ class BiasFreeMLP(nn.Sequential):
     blocks it is given side by side (``mlp(a, b)`` is ``mlp(torch.cat([a, b], 1))``).
 
     ``compute_dtype``: float32 runs the plain ``nn.Sequential`` (the reference); another dtype
-    (bfloat16 on AMX CPUs) runs :class:`_BiasFreeMLPFunction` in it, for CPU inputs: the blocks
-    are copied once, straight into its padded compute-dtype input. Outputs are float32 (float64
-    for float64 inputs). The parameters are the same either way (``0.weight``, ``2.weight``, ...).
+    (bfloat16 on AMX CPUs) runs, for CPU inputs, the fused AMX kernel when it is bfloat16 and
+    ``bfloat16_kernel`` is ``amx`` (the default where the kernel is built), else
+    :class:`_BiasFreeMLPFunction` in that dtype (the blocks copied once, straight into its padded
+    compute-dtype input). Outputs are float32 (float64 for float64 inputs). The parameters are the
+    same either way (``0.weight``, ``2.weight``, ...).
     """
 
-    def __init__(self, widths: list[int], compute_dtype: torch.dtype = torch.float32):
+    def __init__(self, widths: list[int], compute_dtype: torch.dtype = torch.float32, bfloat16_kernel: str | None = None):
         layers: list[nn.Module] = []
         for i, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
             if i:
@@ -173,9 +240,19 @@ class BiasFreeMLP(nn.Sequential):
             layers.append(nn.Linear(fan_in, fan_out, bias=False))
         super().__init__(*layers)
         self.compute_dtype = compute_dtype
+        if bfloat16_kernel is None:
+            bfloat16_kernel = "amx" if compute_dtype == torch.bfloat16 and amx_mlp_here() else "onednn"
+        if bfloat16_kernel not in BFLOAT16_KERNELS:
+            raise ValueError(f"unknown bfloat16 kernel {bfloat16_kernel!r}; allowed: {', '.join(BFLOAT16_KERNELS)}")
+        if bfloat16_kernel == "amx" and not amx_mlp_here():
+            raise ValueError("the fused AMX MLP is not built here, or this CPU has no AMX tiles")
+        self.bfloat16_kernel = bfloat16_kernel
 
     def mixed_precision(self, x: torch.Tensor) -> bool:
         return self.compute_dtype != torch.float32 and x.device.type == "cpu"
+
+    def on_amx(self, x: torch.Tensor) -> bool:
+        return self.mixed_precision(x) and self.compute_dtype == torch.bfloat16 and self.bfloat16_kernel == "amx"
 
     def weights(self) -> list[torch.Tensor]:
         return [m.weight for m in self if isinstance(m, nn.Linear)]
@@ -186,6 +263,8 @@ class BiasFreeMLP(nn.Sequential):
         None on the plain path, which recomputes instead."""
         if not self.mixed_precision(inputs[0]):
             return None
+        if self.on_amx(inputs[0]):
+            return amx_forward(list(inputs), self.weights())
         return forward_activations(list(inputs), self.weights(), self.compute_dtype)
 
     def forward(self, *inputs: torch.Tensor, reuse: MLPActivations | None = None) -> torch.Tensor:
@@ -193,4 +272,6 @@ class BiasFreeMLP(nn.Sequential):
             return super().forward(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
         if reuse is not None and len(reuse.output) != len(inputs[0]):
             raise ValueError(f"reused activations have {len(reuse.output)} rows, the input {len(inputs[0])}")
+        if self.on_amx(inputs[0]):
+            return _AMXMLPFunction.apply(reuse, len(inputs), *inputs, *self.weights())
         return _BiasFreeMLPFunction.apply(self.compute_dtype, reuse, len(inputs), *inputs, *self.weights())

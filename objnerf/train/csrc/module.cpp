@@ -13,6 +13,10 @@ std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions
                                  torch::Tensor aabb, int64_t resolution);
 torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles);
 std::vector<bool> flush_subnormals_everywhere(bool on);
+bool mlp_amx();
+torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
+std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
+                                        bool want_input_grad);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
@@ -24,5 +28,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
   m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
         "set (or clear) flush-to-zero and denormals-are-zero in every OpenMP thread; which threads had them");
+  m.def("mlp_amx", &mlp_amx, "whether the fused AMX MLP was compiled in and the OS grants the tiles");
+  m.def("mlp_forward", &mlp_forward, "bias-free ReLU MLP forward in bfloat16 on AMX tiles (float32 in and out)",
+        py::arg("x"), py::arg("weights"));
+  m.def("mlp_backward", &mlp_backward, "its backward: [input gradient or empty, weight gradients], float32",
+        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }

@@ -1,0 +1,98 @@
+"""The MLPs' bfloat16 paths against each other: the fused AMX kernel (``csrc/mlp.cpp``) and one
+oneDNN product a layer (docs/performance.md).
+
+``python tools/mlp_paths.py kernels``: forward, and forward plus backward, of the field's two
+MLPs (density 32-64-16, colour 31-64-64-3) at 18.7 k, 70 k and 200 k rows (a late, a middle and
+an early step's samples), the AMX kernel, oneDNN and float32 each in turn, three rounds, medians
+of 15 calls.
+
+``python tools/mlp_paths.py train DATASET OBJECT STEPS EVAL_STEPS...``: two trainers of the
+default config, one on each bfloat16 path, a step each in turn from step 0 (so that the
+machine's drift falls on both); at each of EVAL_STEPS a JSON line per path: the training seconds
+so far and the test views' IoU and depth MAE (the paths round differently, so the metrics differ
+by run-to-run noise, not by a bit).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from objnerf.train.mlp import BiasFreeMLP
+
+SHAPES = {"density": [32, 64, 16], "colour": [31, 64, 64, 3]}
+
+
+def median_ms(call, repeats: int = 15) -> float:
+    for _ in range(3):
+        call()
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        seconds.append(time.perf_counter() - start)
+    return 1000 * statistics.median(seconds)
+
+
+def kernels() -> None:
+    torch.manual_seed(0)
+    for name, widths in SHAPES.items():
+        for rows in (18_700, 70_000, 200_000):
+            x = torch.randn(rows, widths[0])
+            upstream = torch.randn(rows, widths[-1])
+            template = BiasFreeMLP(widths)
+            for round_ in range(3):
+                for label, dtype, kernel in (("amx", torch.bfloat16, "amx"), ("onednn", torch.bfloat16, "onednn"),
+                                             ("float32", torch.float32, None)):
+                    mlp = BiasFreeMLP(widths, dtype, bfloat16_kernel=kernel)
+                    mlp.load_state_dict(template.state_dict())
+                    leaf = x.clone().requires_grad_(True)
+
+                    def both():
+                        leaf.grad = None
+                        mlp.zero_grad()
+                        (mlp(leaf) * upstream).sum().backward()
+
+                    with torch.no_grad():
+                        forward = median_ms(lambda: mlp(x))
+                    print(f"{name} {rows} rows, round {round_ + 1}, {label:8s}: forward {forward:.2f} ms, "
+                          f"forward + backward {median_ms(both):.2f} ms", flush=True)
+
+
+def train(data: str, obj: str, steps: int, eval_steps: set[int]) -> None:
+    from objnerf.bench import evaluate_now, train_config
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = train_config(Path(data), steps, obj=obj)
+    setup = prepare(cfg)
+    runs = {}
+    for kernel in ("amx", "onednn"):
+        trainer = Trainer(cfg, setup, torch.device("cpu"))
+        for network in (trainer.field.density_net, trainer.field.colour_net):
+            if network.compute_dtype != torch.bfloat16:
+                sys.exit("the MLPs do not run in bfloat16 here (no AMX, or no fused kernels): nothing to compare")
+            network.bfloat16_kernel = kernel
+        runs[kernel] = [trainer, 0.0]
+    for step in range(1, steps + 1):
+        for run in runs.values():
+            start = time.perf_counter()
+            run[0].train_step()
+            run[1] += time.perf_counter() - start
+        if step in eval_steps:
+            for kernel, (trainer, seconds) in runs.items():
+                print(json.dumps({"kernel": kernel, "step": step, "train_s": round(seconds, 1), **evaluate_now(cfg, trainer)}),
+                      flush=True)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 2 and sys.argv[1] == "kernels":
+        kernels()
+    elif len(sys.argv) >= 6 and sys.argv[1] == "train":
+        train(sys.argv[2], sys.argv[3], int(sys.argv[4]), {int(a) for a in sys.argv[5:]})
+    else:
+        sys.exit(__doc__)
