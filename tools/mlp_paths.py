@@ -16,27 +16,16 @@ by run-to-run noise, not by a bit).
 from __future__ import annotations
 
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
 
 import torch
 
+from encoding_paths import median_ms  # tools/ is on the path when this runs as a script
 from objnerf.train.mlp import BiasFreeMLP
 
 SHAPES = {"density": [32, 64, 16], "colour": [31, 64, 64, 3]}
-
-
-def median_ms(call, repeats: int = 15) -> float:
-    for _ in range(3):
-        call()
-    seconds = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        seconds.append(time.perf_counter() - start)
-    return 1000 * statistics.median(seconds)
 
 
 def kernels() -> None:
@@ -58,6 +47,8 @@ def kernels() -> None:
                         mlp.zero_grad()
                         (mlp(leaf) * upstream).sum().backward()
 
+                    for _ in range(3):  # warm: oneDNN builds its kernels on a shape's first call
+                        both()
                     with torch.no_grad():
                         forward = median_ms(lambda: mlp(x))
                     print(f"{name} {rows} rows, round {round_ + 1}, {label:8s}: forward {forward:.2f} ms, "
