@@ -546,6 +546,12 @@ def test_the_amx_mlp_on_odd_shapes_and_row_counts():
         for g, e in zip([out, grad_x, *got_weights], [hidden[-1] @ w[-1].T, grad, *grad_weights]):
             assert g.dtype == torch.float32 and g.shape == e.shape
             assert float((g.double() - e).norm() / e.norm()) <= 2e-5, (widths, rows)
+    # a NaN carries through the ReLU to its row's output, as in torch, and touches no other row
+    x = torch.randn(200, 32)
+    x[130, 5] = float("nan")
+    weights = [(torch.randn(64, 32) / 6).to(torch.bfloat16), (torch.randn(16, 64) / 8).to(torch.bfloat16)]
+    out = ext.mlp_forward(x, weights)
+    assert out[130].isnan().all() and not out[torch.arange(200) != 130].isnan().any()
     with pytest.raises(RuntimeError, match="widths must be 1 to 64"):
         ext.mlp_forward(torch.zeros(3, 65), [torch.zeros(4, 65, dtype=torch.bfloat16)])
     with pytest.raises(RuntimeError, match="takes 5 inputs"):

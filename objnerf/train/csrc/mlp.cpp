@@ -201,19 +201,23 @@ void rows_to_bf16(const float* src, int64_t width, int64_t row0, int rows, int p
                      dst, pairs);
 }
 
-// h = bfloat16(relu(z)) for a BLOCK x n block (max(z, 0) gives +0 for -0, as torch.relu)
+// h = bfloat16(relu(z)) for a BLOCK x n block. max(0, z) returns its second operand z when z
+// is NaN or -0, so NaNs carry on and -0 stays -0, as in torch.relu.
 void relu_to_bf16(const float* z, int n, uint16_t* h, uint16_t* pairs) {
   const __m512 zero = _mm512_setzero_ps();
   for (int r = 0; r < BLOCK; r += 2)
     for (int c = 0; c < n; c += 16)
-      store_two_rows(bits(_mm512_cvtneps_pbh(_mm512_max_ps(_mm512_loadu_ps(z + r * n + c), zero))),
-                     bits(_mm512_cvtneps_pbh(_mm512_max_ps(_mm512_loadu_ps(z + (r + 1) * n + c), zero))), n, r, c, h, pairs);
+      store_two_rows(bits(_mm512_cvtneps_pbh(_mm512_max_ps(zero, _mm512_load_ps(z + r * n + c)))),
+                     bits(_mm512_cvtneps_pbh(_mm512_max_ps(zero, _mm512_load_ps(z + (r + 1) * n + c)))), n, r, c, h, pairs);
 }
 
-// g = bfloat16(d) where h > 0, else 0 (ReLU's derivative; h is bfloat16 >= 0, so an integer test)
+// g = bfloat16(d) where h > 0, else 0 (ReLU's derivative). On bfloat16 bits as integers, h > 0
+// is 0 < h <= +inf (0x7F80): negatives, -0 and NaNs (above +inf) fail it, as in torch.
 inline __m256i masked_row(const float* d, const uint16_t* h, int i) {
-  const __m256i hv = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(h + i));
-  return _mm256_maskz_mov_epi16(_mm256_cmpgt_epi16_mask(hv, _mm256_setzero_si256()), bits(_mm512_cvtneps_pbh(_mm512_loadu_ps(d + i))));
+  const __m256i hv = _mm256_load_si256(reinterpret_cast<const __m256i*>(h + i));
+  const __mmask16 positive = _mm256_cmpgt_epi16_mask(hv, _mm256_setzero_si256()) &
+                             _mm256_cmple_epi16_mask(hv, _mm256_set1_epi16(0x7F80));
+  return _mm256_maskz_mov_epi16(positive, bits(_mm512_cvtneps_pbh(_mm512_load_ps(d + i))));
 }
 
 void masked_to_bf16(const float* d, const uint16_t* h, int n, uint16_t* g, uint16_t* pairs) {
