@@ -596,6 +596,62 @@ def test_reusing_the_density_pass_changes_nothing():
         field(positions, directions, reuse=kept)
 
 
+def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
+    """``render.terminate_early_in_rounds`` (the density pass a ray at a time in rounds, in C++)
+    against the one pass over every marched sample: the same kept samples, encodings and density
+    outputs, bit for bit, while evaluating fewer samples; on rays short enough that nothing is
+    dropped, the samples come back as they were."""
+    from objnerf.train import fused, render
+    from objnerf.train.field import ObjectField
+
+    torch.manual_seed(0)
+    config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
+    field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, kernels="fused")
+    if not field.rounds_here(torch.zeros(1)):  # no AMX here: the one pass is the only path
+        assert not field.density_net.on_amx(torch.zeros(1))
+        return
+    with torch.no_grad():
+        field.encoding.tables.uniform_(-1, 1)
+    n_rays = 500
+    origins = torch.tensor([0.0, 0.0, 0.1]) + torch.randn(n_rays, 3) * 0.01
+    directions = torch.nn.functional.normalize(torch.randn(n_rays, 3), dim=-1)
+    counts = torch.randint(0, 120, (n_rays,))
+    ray_indices = torch.repeat_interleave(torch.arange(n_rays), counts)
+    t_starts = (torch.arange(len(ray_indices)) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)) * 0.002
+    # long deltas (overlapping intervals do not matter here): a ray's transmittance falls below
+    # 1e-2 within its first 32 of up to 120 samples
+    samples = render.RaySamples(ray_indices, t_starts.float(), t_starts.float() + 0.2, n_rays)
+
+    evaluated = []
+    original = fused.extension().density_in_rounds
+
+    class Counting:  # the extension, counting what the rounds evaluate
+        def __getattr__(self, name):
+            return getattr(fused.extension.__wrapped__(), name)
+
+        def density_in_rounds(self, *args):
+            result = original(*args)
+            evaluated.append(int(result[2].sum()))
+            return result
+
+    for min_transmittance, some_dropped in ((1e-2, True), (1e-30, False)):
+        kept, density_pass = render.terminate_early(field, samples, origins, directions, min_transmittance)
+        saved, fused.extension = fused.extension, lambda: Counting()
+        try:
+            in_rounds, rounds_pass = render.terminate_early(field, samples, origins, directions, min_transmittance,
+                                                            in_rounds=True)
+        finally:
+            fused.extension = saved
+        assert torch.equal(in_rounds.ray_indices, kept.ray_indices) and torch.equal(in_rounds.t_starts, kept.t_starts)
+        assert torch.equal(rounds_pass.encoding.features, density_pass.encoding.features)
+        assert torch.equal(rounds_pass.density_net.output, density_pass.density_net.output)
+        assert (len(kept.ray_indices) < len(ray_indices)) == some_dropped, (len(kept.ray_indices), len(ray_indices))
+        if some_dropped:
+            assert len(kept.ray_indices) <= evaluated[-1] < len(ray_indices)
+        else:
+            assert in_rounds is samples
+
+
 def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, tmp_path: Path):
     """The same seeded run on the fused kernels and on plain PyTorch: the encodings agree to
     float rounding and the marchers exactly, so the metrics agree closely (not bit for bit:

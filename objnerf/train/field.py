@@ -113,6 +113,13 @@ class ObjectField(nn.Module):
         for network in (self.density_net, self.colour_net):
             network.compute_dtype = mlp_dtype if fused else torch.float32
 
+    def rounds_here(self, x: torch.Tensor) -> bool:
+        """Whether early termination can evaluate in rounds inside one C++ call
+        (``render.terminate_early_in_rounds``): the fused encoding and the AMX density MLP, for
+        CPU tensors."""
+        return (self.fused and getattr(self.encoding, "enabled", False) and self.encoding.tables.dtype == torch.float32
+                and self.density_net.on_amx(x))
+
     @property
     def mlp_dtype(self) -> torch.dtype:
         """The dtype the MLPs compute in where the field now lives (bfloat16 runs on the CPU only)."""

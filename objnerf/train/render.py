@@ -24,7 +24,8 @@ from torch import nn
 
 from objnerf.train import fused
 from objnerf.train.field import DensityPass, ObjectField
-from objnerf.train.mlp import as_rows
+from objnerf.train.fused import Precomputed
+from objnerf.train.mlp import MLPActivations, as_rows
 
 
 @dataclass
@@ -186,13 +187,16 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
 
 @torch.no_grad()
 def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor,
-                    min_transmittance: float) -> tuple[RaySamples, DensityPass | None]:
+                    min_transmittance: float, in_rounds: bool = False) -> tuple[RaySamples, DensityPass | None]:
     """Drop samples after a ray's transmittance fell below ``min_transmittance``, using a
     no-grad density pass (their weights are negligible, so they need no gradient). Also returns
     that pass for the kept samples, for the training pass to reuse (None if nothing was
-    evaluated)."""
+    evaluated). ``in_rounds``: evaluate in rounds where the kernels allow
+    (:func:`terminate_early_in_rounds`; the same result, faster when many samples are dropped)."""
     if not len(samples.ray_indices):
         return samples, None
+    if in_rounds and field.rounds_here(origins):
+        return terminate_early_in_rounds(field, samples, origins, directions, min_transmittance)
     sigmas, density_pass = field.density_pass(samples.positions(origins, directions))
     optical = sigmas * samples.deltas
     transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
@@ -202,6 +206,48 @@ def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tens
     return samples.subset(keep), density_pass.subset(keep)
 
 
+# the rounds' first size, and how far below the threshold a ray's transmittance must fall before
+# its next samples are skipped (a factor 2: far beyond the rounding of the keep rule below)
+FIRST_ROUND, STOP_MARGIN = 16, 0.5
+# rounds pay once a step keeps under this share of its marched samples (late in training about a
+# third; early, on the warming grid, nearly all, and the rounds only add calls)
+ROUNDS_BELOW_KEPT_SHARE = 0.5
+
+
+@torch.no_grad()
+def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor,
+                              min_transmittance: float) -> tuple[RaySamples, DensityPass]:
+    """:func:`terminate_early` with its density pass in rounds (``csrc/termination.cpp``): a
+    ray's samples are evaluated 16, 16, 32, 64, ... at a time until its transmittance falls below
+    ``STOP_MARGIN * min_transmittance``, and the keep rule then runs over what was evaluated.
+    Late in training that evaluates about half the marched samples
+    (``tools/termination_rounds.py``). Every evaluated row is the one-pass's bit for bit, and every
+    sample the one-pass keeps is evaluated, so both keep the same samples (up to a transmittance
+    within rounding of the threshold) with the same density pass."""
+    n_rays = samples.n_rays
+    counts = torch.bincount(samples.ray_indices, minlength=n_rays)
+    encoding = field.encoding
+    weights = [w.detach().to(torch.bfloat16) for w in field.density_net.weights()]
+    features, outputs, evaluated = fused.extension().density_in_rounds(
+        field.normalise(samples.positions(origins, directions)), samples.deltas, counts, encoding.tables.detach(),
+        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND)
+    if int(evaluated.sum()) == len(samples.ray_indices):  # early in training every sample is evaluated
+        rows, seen, seen_outputs = None, samples, outputs
+    else:
+        first = torch.cumsum(counts, 0) - counts
+        rows = torch.repeat_interleave(first - (torch.cumsum(evaluated, 0) - evaluated), evaluated) + torch.arange(int(evaluated.sum()))
+        seen, seen_outputs = samples.subset(rows), outputs.index_select(0, rows)
+    sigmas = torch.exp(seen_outputs[:, 0])
+    transmittance_before = torch.exp(-exclusive_sum_by_ray(sigmas * seen.deltas, seen.ray_indices, n_rays))
+    keep = (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
+    if len(keep) == len(samples.ray_indices):  # nothing dropped: skip the copies, as the one pass does
+        return samples, DensityPass(Precomputed(features), MLPActivations([], outputs))
+    if rows is not None:
+        keep = rows.index_select(0, keep)
+    return samples.subset(keep), DensityPass(Precomputed(features.index_select(0, keep)),
+                                             MLPActivations([], outputs.index_select(0, keep)))
+
+
 @dataclass
 class RenderedRays:
     colour: torch.Tensor  # R x 3, composited over ``background``
@@ -209,22 +255,25 @@ class RenderedRays:
     opacity: torch.Tensor  # R, sum of weights
     depth: torch.Tensor  # R, sum w_i t_i (distance along the unit ray; not normalised)
     final_transmittance: torch.Tensor  # R
-    n_samples: int
+    n_samples: int  # through the field
+    n_marched: int  # before early termination
 
 
 def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor,
                 t_far: torch.Tensor, grid: OccupancyGrid, step: float, max_samples: int,
                 background: torch.Tensor, jitter: torch.Tensor | None = None,
-                early_stop_transmittance: float = 0.0) -> RenderedRays:
+                early_stop_transmittance: float = 0.0, terminate_in_rounds: bool = False) -> RenderedRays:
     """``C = sum w_i c_i + T_N c_bg``, ``D = sum w_i t_i`` (paper eq. 1, with Instant-NGP's
     background compositing), and the surface colour ``sum_i (w_i / O) c_i`` with ``O = sum w_i``
     (the colour where the ray ends; its gradient reaches the colours only).
     ``early_stop_transmittance > 0``: drop the samples behind that transmittance first
-    (:func:`terminate_early`; 0 keeps every sample)."""
+    (:func:`terminate_early`, in rounds with ``terminate_in_rounds``; 0 keeps every sample)."""
     samples = march_rays(origins, directions, t_near, t_far, step, max_samples, grid, jitter, use_fused=field.fused)
+    n_marched = len(samples.ray_indices)
     density_pass = None
     if early_stop_transmittance > 0:
-        samples, density_pass = terminate_early(field, samples, origins, directions, early_stop_transmittance)
+        samples, density_pass = terminate_early(field, samples, origins, directions, early_stop_transmittance,
+                                                in_rounds=terminate_in_rounds)
     n_rays, ray_indices = len(origins), samples.ray_indices
     if len(ray_indices):
         sigmas, colours = field(samples.positions(origins, directions), directions, reuse=density_pass,
@@ -238,4 +287,4 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     surface_colour = sum_by_ray(fixed[:, None] * colours, ray_indices, n_rays)
     return RenderedRays(colour=colour, surface_colour=surface_colour, opacity=opacity,
                         depth=sum_by_ray(weights * samples.t_mid, ray_indices, n_rays),
-                        final_transmittance=final, n_samples=len(ray_indices))
+                        final_transmittance=final, n_samples=len(ray_indices), n_marched=n_marched)

@@ -31,7 +31,7 @@ from objnerf.train.encoding import HashGridConfig
 from objnerf.train.field import ObjectField
 from objnerf.train.optim import Adam
 from objnerf.train.rays import PoseCorrection, camera_directions, intersect_aabb, world_rays
-from objnerf.train.render import OccupancyGrid, render_rays
+from objnerf.train.render import ROUNDS_BELOW_KEPT_SHARE, OccupancyGrid, render_rays
 
 
 @dataclass
@@ -136,6 +136,7 @@ class Trainer:
         self.step_index = 0
         self.rays_per_step = cfg.train.rays_per_step  # adapted each step when samples_per_step is set
         self.rays_seen = 0
+        self.terminate_in_rounds = False  # render.terminate_early_in_rounds: decided by the last step
         self.samples_seen = 0
         self.train_seconds = 0.0
 
@@ -187,7 +188,11 @@ class Trainer:
 
         out = render_rays(self.field, of_hits(origins), of_hits(directions), of_hits(t_near), of_hits(t_far), self.grid,
                           self.setup.step, self.setup.max_samples, of_hits(background), of_hits(jitter),
-                          early_stop_transmittance=cfg.early_stop_transmittance)
+                          early_stop_transmittance=cfg.early_stop_transmittance,
+                          terminate_in_rounds=self.terminate_in_rounds)
+        # the next step's termination pass in rounds where this one dropped many samples (the same
+        # samples either way)
+        self.terminate_in_rounds = out.n_samples < ROUNDS_BELOW_KEPT_SHARE * out.n_marched
         depth = self.pool.depth_z.index_select(0, hit) / of_hits(cos_theta) if cfg.depth else None
         loss = losses.total_loss(out, self.pool.positive.index_select(0, hit), self.pool.rgb.index_select(0, hit),
                                  of_hits(background), depth, cfg, batch_size=n_rays,

@@ -14,6 +14,9 @@ std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions
 torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles);
 std::vector<bool> flush_subnormals_everywhere(bool on);
 bool mlp_amx();
+std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor deltas, torch::Tensor counts,
+                                             torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
+                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round);
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
 std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
                                         bool want_input_grad);
@@ -33,5 +36,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("x"), py::arg("weights"));
   m.def("mlp_backward", &mlp_backward, "its backward: [input gradient or empty, weight gradients], float32",
         py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
+  m.def("density_in_rounds", &density_in_rounds,
+        "early termination's density pass in rounds a ray (fused encoding and AMX MLP): [features, outputs, evaluated]",
+        py::arg("points"), py::arg("deltas"), py::arg("counts"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
+        py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"));
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }
