@@ -22,7 +22,8 @@ from objnerf.train.render import OccupancyGrid, RenderedRays
 def rendered(colour, surface_colour, opacity, depth, final_transmittance) -> RenderedRays:
     as_tensor = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
     return RenderedRays(colour=as_tensor(colour), surface_colour=as_tensor(surface_colour), opacity=as_tensor(opacity),
-                        depth=as_tensor(depth), final_transmittance=as_tensor(final_transmittance), n_samples=0)
+                        depth=as_tensor(depth), final_transmittance=as_tensor(final_transmittance), n_samples=0,
+                        n_marched=0)
 
 
 WEIGHTS = OmegaConf.create({"depth_weight": 3.0, "depth_max_transmittance": 1e-4, "surface_colour_weight": 0.5,
