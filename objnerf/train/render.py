@@ -185,6 +185,13 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
     return RaySamples(ray_indices, t - 0.5 * step, t + 0.5 * step, len(origins))
 
 
+def kept_rows(sigmas: torch.Tensor, samples: RaySamples, min_transmittance: float) -> torch.Tensor:
+    """The samples whose transmittance before them, ``exp(-sum_{j<i} sigma_j delta_j)`` along
+    their ray, exceeds ``min_transmittance`` (indices; a prefix of each ray)."""
+    transmittance_before = torch.exp(-exclusive_sum_by_ray(sigmas * samples.deltas, samples.ray_indices, samples.n_rays))
+    return (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
+
+
 @torch.no_grad()
 def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tensor, directions: torch.Tensor,
                     min_transmittance: float, in_rounds: bool = False) -> tuple[RaySamples, DensityPass | None]:
@@ -198,10 +205,8 @@ def terminate_early(field: ObjectField, samples: RaySamples, origins: torch.Tens
     if in_rounds and field.rounds_here(origins):
         return terminate_early_in_rounds(field, samples, origins, directions, min_transmittance)
     sigmas, density_pass = field.density_pass(samples.positions(origins, directions))
-    optical = sigmas * samples.deltas
-    transmittance_before = torch.exp(-exclusive_sum_by_ray(optical, samples.ray_indices, samples.n_rays))
-    keep = (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
-    if len(keep) == len(optical):  # early in training nothing is dropped: skip the copies
+    keep = kept_rows(sigmas, samples, min_transmittance)
+    if len(keep) == len(sigmas):  # early in training nothing is dropped: skip the copies
         return samples, density_pass
     return samples.subset(keep), density_pass.subset(keep)
 
@@ -237,9 +242,7 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
         first = torch.cumsum(counts, 0) - counts
         rows = torch.repeat_interleave(first - (torch.cumsum(evaluated, 0) - evaluated), evaluated) + torch.arange(int(evaluated.sum()))
         seen, seen_outputs = samples.subset(rows), outputs.index_select(0, rows)
-    sigmas = torch.exp(seen_outputs[:, 0])
-    transmittance_before = torch.exp(-exclusive_sum_by_ray(sigmas * seen.deltas, seen.ray_indices, n_rays))
-    keep = (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
+    keep = kept_rows(torch.exp(seen_outputs[:, 0]), seen, min_transmittance)
     if len(keep) == len(samples.ray_indices):  # nothing dropped: skip the copies, as the one pass does
         return samples, DensityPass(Precomputed(features), MLPActivations([], outputs))
     if rows is not None:
