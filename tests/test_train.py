@@ -508,6 +508,61 @@ def test_mlp_in_bfloat16_against_a_float64_emulation(kernel: str):
         assert float((g.double() - e).norm() / e.norm()) <= tolerance
 
 
+def test_the_float32_mlp_kernel_against_float64():
+    """The fused float32 kernel (``csrc/mlp_f32.cpp``, AVX-512; the fused MLP where the CPU has
+    no AMX) against autograd in float64: outputs and gradients within 1e-5 relative, through
+    ``BiasFreeMLP`` on an input given as two column blocks and straight through the extension on
+    widths that are not multiples of 16, a single row and row counts past a block of 64; a NaN
+    stays in its row; the fused field picks it exactly where it is built and there is no AMX."""
+    from objnerf.train import fused
+    from objnerf.train.field import ObjectField
+    from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here, avx512_mlp_here
+
+    assert avx512_mlp_here() == (fused.available() and "avx512f" in fused.cpu_features().split())
+    if not avx512_mlp_here():
+        with pytest.raises(ValueError, match="AVX-512"):
+            BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512")
+        return
+    field = ObjectField(torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]), HashGridConfig(levels=2, log2_table_size=8), kernels="fused")
+    assert field.density_net.fused_kernel(torch.zeros(1, 4)) == ("amx" if amx_mlp_here() else "avx512")
+    ext = fused.extension()
+    torch.manual_seed(0)
+    mlp = BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512")
+    wide = BiasFreeMLP([31, 64, 64, 3]).double()
+    wide.load_state_dict(mlp.state_dict())
+    x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
+    got = _mlp_outputs_and_grads(mlp, [x[:, :15], x[:, 15:]], upstream)
+    expected = _mlp_outputs_and_grads(wide, [x.double()], upstream.double())
+    expected[1:2] = [expected[1][:, :15], expected[1][:, 15:]]
+    assert all(g.dtype == torch.float32 for g in got) and len(got) == len(expected)
+    for g, e in zip(got, expected):
+        assert float((g.double() - e).norm() / e.norm()) <= 1e-5
+    for widths, rows in [([5, 16, 7], 65), ([32, 64, 16], 1), ([17, 33, 64, 1], 300), ([64, 64], 128)]:
+        weights = [torch.randn(o, i) / i ** 0.5 for i, o in zip(widths[:-1], widths[1:])]
+        x, upstream = torch.randn(rows, widths[0]), torch.randn(rows, widths[-1])
+        leaf = x.double().requires_grad_(True)
+        exact = [w.double().requires_grad_(True) for w in weights]
+        h = leaf
+        for w in exact[:-1]:
+            h = torch.relu(h @ w.T)
+        out = h @ exact[-1].T
+        out.backward(upstream.double())
+        grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, upstream, True)
+        without_x = ext.mlp_backward_f32(x, weights, upstream, False)
+        assert without_x[0] is None and all(torch.equal(a, b) for a, b in zip(without_x[1:], grad_weights))
+        for g, e in zip([ext.mlp_forward_f32(x, weights), grad_x, *grad_weights], [out.detach(), leaf.grad] + [w.grad for w in exact]):
+            assert g.dtype == torch.float32 and g.shape == e.shape
+            assert float((g.double() - e).norm() / e.norm()) <= 1e-5, (widths, rows)
+    x = torch.randn(200, 32)
+    x[130, 5] = float("nan")
+    out = ext.mlp_forward_f32(x, [torch.randn(64, 32) / 6, torch.randn(16, 64) / 8])
+    assert out[130].isnan().all() and not out[torch.arange(200) != 130].isnan().any()
+    with pytest.raises(RuntimeError, match="widths must be 1 to 64"):
+        ext.mlp_forward_f32(torch.zeros(3, 65), [torch.zeros(4, 65)])
+    with pytest.raises(RuntimeError, match="takes 5 inputs"):
+        ext.mlp_forward_f32(torch.zeros(3, 4), [torch.zeros(4, 5)])
+
+
 def test_the_amx_mlp_on_odd_shapes_and_row_counts():
     """The AMX kernel pads widths to 16 and rows to blocks of 128 itself: widths that are not
     multiples of 16, a single row, a row count one past a block, and the input's gradient left
@@ -607,8 +662,8 @@ def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
     torch.manual_seed(0)
     config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
     field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, kernels="fused")
-    if not field.rounds_here(torch.zeros(1)):  # no AMX here: the one pass is the only path
-        assert not field.density_net.on_amx(torch.zeros(1))
+    if not field.rounds_here(torch.zeros(1)):  # no fused MLP here (neither AMX nor AVX-512): the one pass is the only path
+        assert field.density_net.fused_kernel(torch.zeros(1)) is None
         return
     with torch.no_grad():
         field.encoding.tables.uniform_(-1, 1)

@@ -1,16 +1,17 @@
-"""The MLPs' bfloat16 paths against each other: the fused AMX kernel (``csrc/mlp.cpp``) and one
-oneDNN product a layer (docs/performance.md).
+"""The MLPs' paths against each other (docs/performance.md): in bfloat16 the fused AMX kernel
+(``csrc/mlp.cpp``) and one oneDNN product a layer; in float32 the fused AVX-512 kernel
+(``csrc/mlp_f32.cpp``) and plain PyTorch.
 
 ``python tools/mlp_paths.py kernels``: forward, and forward plus backward, of the field's two
 MLPs (density 32-64-16, colour 31-64-64-3) at 18.7 k, 70 k and 200 k rows (a late, a middle and
-an early step's samples), the AMX kernel, oneDNN and float32 each in turn, three rounds, medians
-of 15 calls.
+an early step's samples), every path this machine has each in turn, three rounds, medians of 15
+calls.
 
 ``python tools/mlp_paths.py train DATASET OBJECT STEPS EVAL_STEPS...``: two trainers of the
-default config, one on each bfloat16 path, a step each in turn from step 0 (so that the
-machine's drift falls on both); at each of EVAL_STEPS a JSON line per path: the training seconds
-so far and the test views' IoU and depth MAE (the paths round differently, so the metrics differ
-by run-to-run noise, not by a bit).
+default config, a step each in turn from step 0 (so that the machine's drift falls on both): on
+a CPU with AMX one on each bfloat16 path, else one on each float32 path; at each of EVAL_STEPS a
+JSON line per path: the training seconds so far and the test views' IoU and depth MAE (the paths
+round differently, so the metrics differ by run-to-run noise, not by a bit).
 """
 
 from __future__ import annotations
@@ -23,9 +24,21 @@ from pathlib import Path
 import torch
 
 from encoding_paths import median_ms  # tools/ is on the path when this runs as a script
-from objnerf.train.mlp import BiasFreeMLP
+from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here, avx512_mlp_here
 
 SHAPES = {"density": [32, 64, 16], "colour": [31, 64, 64, 3]}
+
+
+def paths_here() -> dict[str, dict]:
+    """Each MLP path this machine runs: its label -> BiasFreeMLP's keyword arguments."""
+    paths = {}
+    if amx_mlp_here():
+        paths["amx"] = {"compute_dtype": torch.bfloat16, "bfloat16_kernel": "amx"}
+        paths["onednn"] = {"compute_dtype": torch.bfloat16, "bfloat16_kernel": "onednn"}
+    if avx512_mlp_here():
+        paths["avx512"] = {"compute_dtype": torch.float32, "float32_kernel": "avx512"}
+    paths["float32"] = {"compute_dtype": torch.float32}
+    return paths
 
 
 def kernels() -> None:
@@ -36,9 +49,8 @@ def kernels() -> None:
             upstream = torch.randn(rows, widths[-1])
             template = BiasFreeMLP(widths)
             for round_ in range(3):
-                for label, dtype, kernel in (("amx", torch.bfloat16, "amx"), ("onednn", torch.bfloat16, "onednn"),
-                                             ("float32", torch.float32, None)):
-                    mlp = BiasFreeMLP(widths, dtype, bfloat16_kernel=kernel)
+                for label, path in paths_here().items():
+                    mlp = BiasFreeMLP(widths, **path)
                     mlp.load_state_dict(template.state_dict())
                     leaf = x.clone().requires_grad_(True)
 
@@ -61,14 +73,19 @@ def train(data: str, obj: str, steps: int, eval_steps: set[int]) -> None:
 
     cfg = train_config(Path(data), steps, obj=obj)
     setup = prepare(cfg)
+    paths = paths_here()
+    # the default and the path it replaced: bfloat16 where the CPU has AMX, else float32
+    pair = ["amx", "onednn"] if "amx" in paths else ["avx512", "float32"]
+    if pair[0] not in paths:
+        sys.exit("neither the AMX nor the AVX-512 MLP kernel is built here: nothing to compare")
     runs = {}
-    for kernel in ("amx", "onednn"):
+    for label in pair:
         trainer = Trainer(cfg, setup, torch.device("cpu"))
         for network in (trainer.field.density_net, trainer.field.colour_net):
-            if network.compute_dtype != torch.bfloat16:
-                sys.exit("the MLPs do not run in bfloat16 here (no AMX, or no fused kernels): nothing to compare")
-            network.bfloat16_kernel = kernel
-        runs[kernel] = [trainer, 0.0]
+            network.compute_dtype = paths[label]["compute_dtype"]
+            network.bfloat16_kernel = paths[label].get("bfloat16_kernel", network.bfloat16_kernel)
+            network.float32_kernel = paths[label].get("float32_kernel", "plain")
+        runs[label] = [trainer, 0.0]
     for step in range(1, steps + 1):
         for run in runs.values():
             start = time.perf_counter()

@@ -55,7 +55,7 @@ occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacit
 mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs
 checkpoint_every: 250
 device: auto             # auto: cuda when available, else cpu
-kernels: auto            # auto = the fused CPU kernels (hash encoding, ray marcher) where they build, MLPs in bfloat16 where the CPU has AMX; fused = the same, the kernels required; reference = plain float32 PyTorch
+kernels: auto            # auto = the fused CPU kernels (hash encoding, ray marcher) where they build, MLPs in bfloat16 where the CPU has AMX, else in float32 through the fused AVX-512 kernel; fused = the same, the kernels required; reference = plain float32 PyTorch
 threads: 0               # CPU threads for torch and the fused kernels; 0 = every core (the workflow passes its job's threads)
 field:
   levels: 16             # the paper's Table I

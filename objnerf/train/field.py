@@ -6,7 +6,7 @@
   (16 values), two hidden layers of 64, sigmoid RGB;
 - no biases in either MLP, as in tiny-cuda-nn's fully fused MLP; with the fused kernels on a
   CPU with AMX, both run in bfloat16 (``objnerf/train/mlp.py``), as tiny-cuda-nn runs them in
-  half precision.
+  half precision, and elsewhere in float32 through the fused AVX-512 kernel where it is built.
 
 Positions are world metres; the field normalises them into the object's loose box.
 """
@@ -21,7 +21,7 @@ from torch import nn
 from objnerf.errors import ConfigError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.fused import Precomputed
-from objnerf.train.mlp import BiasFreeMLP, MLPActivations, as_rows, fast_bfloat16_here
+from objnerf.train.mlp import BiasFreeMLP, MLPActivations, as_rows, avx512_mlp_here, fast_bfloat16_here
 
 
 class TruncExp(torch.autograd.Function):
@@ -60,7 +60,7 @@ KERNELS = ("auto", "fused", "reference")
 
 def fused_kernels_here(kernels: str) -> bool:
     """Whether to use the fused CPU kernels (hash encoding, ray marcher; with them, bfloat16 MLPs
-    where the CPU has AMX). ``auto``: when they build here; ``fused``: required; ``reference``:
+    where the CPU has AMX, else the fused float32 MLP where the CPU has AVX-512). ``auto``: when they build here; ``fused``: required; ``reference``:
     never, plain float32 PyTorch throughout. The fused ones fall back to the reference by
     themselves on CUDA tensors."""
     if kernels not in KERNELS:
@@ -94,14 +94,17 @@ class ObjectField(nn.Module):
         self.encoding = make_encoding(grid, "fused" if self.fused else "reference")
         # no biases, as in tiny-cuda-nn's fully fused MLP (also 20 % faster here: addmm copies the
         # bias into every output row before the product); bfloat16 products where AMX makes
-        # them several times faster, with the fused kernels (the reference stays float32)
+        # them several times faster, with the fused kernels (the reference stays float32); without
+        # AMX, float32 through the fused AVX-512 kernel where it is built
         mlp_dtype = torch.bfloat16 if self.fused and fast_bfloat16_here() else torch.float32
-        self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype)
-        self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype)
+        float32_kernel = "avx512" if self.fused and avx512_mlp_here() else "plain"
+        self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype, float32_kernel=float32_kernel)
+        self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype, float32_kernel=float32_kernel)
 
     def use_kernels(self, fused: bool, mlp_dtype: torch.dtype | None = None) -> None:
         """Switch a field built with the fused kernels between them (``fused``; MLPs in
-        ``mlp_dtype``, default the fastest here) and the plain float32 reference, keeping its
+        ``mlp_dtype``, default the fastest here; float32 ones through the fused AVX-512 kernel
+        where it is built) and the plain float32 reference, keeping its
         parameters: the bench times both on one trained field."""
         if fused and not hasattr(self.encoding, "enabled"):
             raise ValueError("this field was built without the fused kernels")
@@ -112,13 +115,14 @@ class ObjectField(nn.Module):
             mlp_dtype = torch.bfloat16 if fused and fast_bfloat16_here() else torch.float32
         for network in (self.density_net, self.colour_net):
             network.compute_dtype = mlp_dtype if fused else torch.float32
+            network.float32_kernel = "avx512" if fused and avx512_mlp_here() else "plain"
 
     def rounds_here(self, x: torch.Tensor) -> bool:
         """Whether early termination can evaluate in rounds inside one C++ call
-        (``render.terminate_early_in_rounds``): the fused encoding and the AMX density MLP, for
-        CPU tensors."""
+        (``render.terminate_early_in_rounds``): the fused encoding and a fused density MLP (AMX
+        or AVX-512), for CPU tensors."""
         return (self.fused and getattr(self.encoding, "enabled", False) and self.encoding.tables.dtype == torch.float32
-                and self.density_net.on_amx(x))
+                and self.density_net.fused_kernel(x) is not None)
 
     @property
     def mlp_dtype(self) -> torch.dtype:

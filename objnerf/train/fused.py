@@ -1,7 +1,8 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
-(``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them;
-``objnerf/train/mlp.py`` uses it) and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``),
-compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
+(``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them)
+or in float32 with AVX-512 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
+termination's density pass in rounds (``csrc/termination.cpp``) and the surface metrics'
+point-to-mesh distance (``csrc/distance.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
 (``make`` builds them at install time; a missing build is compiled on first use, about a
 minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
 set (the build uses ``-march=native``), the compiler, the flags, torch and the sources. So on a
@@ -30,7 +31,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "termination.cpp", "subnormals.cpp", "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "subnormals.cpp", "module.cpp")]
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does

@@ -22,6 +22,10 @@ float32. Two bfloat16 paths:
 - ``onednn``: one oneDNN product per layer, the hidden layers kept for the backward; the output
   and the gradients are rounded to bfloat16 as well (its products write bfloat16).
 
+In float32, on CPUs without AMX, ``float32_kernel="avx512"`` runs ``csrc/mlp_f32.cpp``: the same
+block-at-a-time design with AVX-512 products, nothing rounded beyond float32 (the sums run in
+another order than torch's, so the last bits differ from the plain path's).
+
 >>> torch.manual_seed(0) and None
 >>> mlp = BiasFreeMLP([4, 8, 2], compute_dtype=torch.float64)
 >>> x = torch.randn(3, 4)
@@ -39,6 +43,7 @@ import torch
 from torch import nn
 
 BFLOAT16_KERNELS = ("amx", "onednn")
+FLOAT32_KERNELS = ("plain", "avx512")
 
 
 def fast_bfloat16_here() -> bool:
@@ -54,6 +59,14 @@ def amx_mlp_here() -> bool:
     from objnerf.train import fused
 
     return fused.available() and bool(fused.extension().mlp_amx())
+
+
+@functools.cache
+def avx512_mlp_here() -> bool:
+    """Whether the fused float32 MLP kernel (``csrc/mlp_f32.cpp``, AVX-512) is built here."""
+    from objnerf.train import fused
+
+    return fused.available() and bool(fused.extension().mlp_f32_vectorised())
 
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -147,28 +160,37 @@ def _side_by_side(inputs: list[torch.Tensor]) -> torch.Tensor:
     return x.float().contiguous()
 
 
-def amx_forward(inputs: list[torch.Tensor], weights: list[torch.Tensor]) -> MLPActivations:
-    """The forward pass through the fused AMX kernel: only the output is kept (its backward
-    computes the hidden layers again)."""
+def fused_forward(kernel: str, inputs: list[torch.Tensor], weights: list[torch.Tensor]) -> MLPActivations:
+    """The forward pass through a fused kernel (``amx``: bfloat16 on AMX tiles, ``avx512``:
+    float32): only the output is kept (its backward computes the hidden layers again)."""
     from objnerf.train import fused
 
-    bf16 = [w.to(torch.bfloat16) for w in weights]
-    return MLPActivations([], fused.extension().mlp_forward(_side_by_side(inputs), bf16))
+    ext = fused.extension()
+    if kernel == "amx":
+        return MLPActivations([], ext.mlp_forward(_side_by_side(inputs), [w.to(torch.bfloat16) for w in weights]))
+    return MLPActivations([], ext.mlp_forward_f32(_side_by_side(inputs), [w.float().contiguous() for w in weights]))
 
 
-class _AMXMLPFunction(torch.autograd.Function):
-    """Inputs: ``reuse`` (this very forward, made earlier without grad), the number of input
-    blocks, the blocks, the weights (float32 masters; the kernel takes them in bfloat16)."""
+class _FusedMLPFunction(torch.autograd.Function):
+    """Inputs: the kernel (``amx`` or ``avx512``), ``reuse`` (this very forward, made earlier
+    without grad), the number of input blocks, the blocks, the weights (float32 masters; the AMX
+    kernel takes them in bfloat16)."""
 
     @staticmethod
-    def forward(ctx, reuse, n_inputs, *tensors):
+    def forward(ctx, kernel, reuse, n_inputs, *tensors):
         from objnerf.train import fused
 
+        ext = fused.extension()
         inputs = list(tensors[:n_inputs])
         x = _side_by_side(inputs)
-        weights = [w.to(torch.bfloat16) for w in tensors[n_inputs:]]
-        out = reuse.output if reuse is not None else fused.extension().mlp_forward(x, weights)
+        if kernel == "amx":
+            weights = [w.to(torch.bfloat16) for w in tensors[n_inputs:]]
+            out = reuse.output if reuse is not None else ext.mlp_forward(x, weights)
+        else:
+            weights = [w.float().contiguous() for w in tensors[n_inputs:]]
+            out = reuse.output if reuse is not None else ext.mlp_forward_f32(x, weights)
         ctx.save_for_backward(x, *weights)
+        ctx.kernel = kernel
         ctx.input_blocks = [(t.shape[1], t.dtype) for t in inputs]
         return out
 
@@ -176,14 +198,16 @@ class _AMXMLPFunction(torch.autograd.Function):
     def backward(ctx, grad_out):
         from objnerf.train import fused
 
+        ext = fused.extension()
         x, *weights = ctx.saved_tensors
-        input_needs_grad = ctx.needs_input_grad[2:2 + len(ctx.input_blocks)]
-        grad_x, *grad_weights = fused.extension().mlp_backward(x, weights, grad_out.float(), any(input_needs_grad))
+        input_needs_grad = ctx.needs_input_grad[3:3 + len(ctx.input_blocks)]
+        backward = ext.mlp_backward if ctx.kernel == "amx" else ext.mlp_backward_f32
+        grad_x, *grad_weights = backward(x, weights, grad_out.float().contiguous(), any(input_needs_grad))
         grad_inputs, column = [], 0
         for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
             grad_inputs.append(grad_x[:, column:column + width].to(dtype) if needed else None)
             column += width
-        return (None, None, *grad_inputs, *grad_weights)
+        return (None, None, None, *grad_inputs, *grad_weights)
 
 
 class _BiasFreeMLPFunction(torch.autograd.Function):
@@ -224,15 +248,17 @@ class BiasFreeMLP(nn.Sequential):
     """``Linear(no bias), ReLU, ..., Linear(no bias)`` over ``widths``, applied to the column
     blocks it is given side by side (``mlp(a, b)`` is ``mlp(torch.cat([a, b], 1))``).
 
-    ``compute_dtype``: float32 runs the plain ``nn.Sequential`` (the reference); another dtype
-    (bfloat16 on AMX CPUs) runs, for CPU inputs, the fused AMX kernel when it is bfloat16 and
+    ``compute_dtype``: float32 runs the plain ``nn.Sequential`` (the reference), or with
+    ``float32_kernel="avx512"`` the fused float32 kernel for CPU inputs; another dtype (bfloat16
+    on AMX CPUs) runs, for CPU inputs, the fused AMX kernel when it is bfloat16 and
     ``bfloat16_kernel`` is ``amx`` (the default where the kernel is built), else
     :class:`_BiasFreeMLPFunction` in that dtype (the blocks copied once, straight into its padded
     compute-dtype input). Outputs are float32 (float64 for float64 inputs). The parameters are the
     same either way (``0.weight``, ``2.weight``, ...).
     """
 
-    def __init__(self, widths: list[int], compute_dtype: torch.dtype = torch.float32, bfloat16_kernel: str | None = None):
+    def __init__(self, widths: list[int], compute_dtype: torch.dtype = torch.float32, bfloat16_kernel: str | None = None,
+                 float32_kernel: str = "plain"):
         layers: list[nn.Module] = []
         for i, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
             if i:
@@ -247,12 +273,33 @@ class BiasFreeMLP(nn.Sequential):
         if bfloat16_kernel == "amx" and not amx_mlp_here():
             raise ValueError("the fused AMX MLP is not built here, or this CPU has no AMX tiles")
         self.bfloat16_kernel = bfloat16_kernel
+        self.float32_kernel = float32_kernel
+
+    @property
+    def float32_kernel(self) -> str:
+        return self._float32_kernel
+
+    @float32_kernel.setter
+    def float32_kernel(self, kernel: str) -> None:
+        if kernel not in FLOAT32_KERNELS:
+            raise ValueError(f"unknown float32 kernel {kernel!r}; allowed: {', '.join(FLOAT32_KERNELS)}")
+        if kernel == "avx512" and not avx512_mlp_here():
+            raise ValueError("the fused float32 MLP is not built here (it needs AVX-512)")
+        self._float32_kernel = kernel
+
+    def fused_kernel(self, x: torch.Tensor) -> str | None:
+        """The fused kernel that runs for input ``x`` (``amx``, ``avx512``), or None."""
+        if x.device.type != "cpu":
+            return None
+        if self.compute_dtype == torch.float32:
+            return "avx512" if self.float32_kernel == "avx512" and x.dtype == torch.float32 else None
+        return "amx" if self.compute_dtype == torch.bfloat16 and self.bfloat16_kernel == "amx" else None
 
     def mixed_precision(self, x: torch.Tensor) -> bool:
         return self.compute_dtype != torch.float32 and x.device.type == "cpu"
 
     def on_amx(self, x: torch.Tensor) -> bool:
-        return self.mixed_precision(x) and self.compute_dtype == torch.bfloat16 and self.bfloat16_kernel == "amx"
+        return self.fused_kernel(x) == "amx"
 
     def weights(self) -> list[torch.Tensor]:
         return [m.weight for m in self if isinstance(m, nn.Linear)]
@@ -261,17 +308,19 @@ class BiasFreeMLP(nn.Sequential):
     def forward_keeping(self, *inputs: torch.Tensor) -> MLPActivations | None:
         """The forward pass without grad, kept to be passed back as ``reuse`` on the same rows;
         None on the plain path, which recomputes instead."""
+        kernel = self.fused_kernel(inputs[0])
+        if kernel is not None:
+            return fused_forward(kernel, list(inputs), self.weights())
         if not self.mixed_precision(inputs[0]):
             return None
-        if self.on_amx(inputs[0]):
-            return amx_forward(list(inputs), self.weights())
         return forward_activations(list(inputs), self.weights(), self.compute_dtype)
 
     def forward(self, *inputs: torch.Tensor, reuse: MLPActivations | None = None) -> torch.Tensor:
-        if not self.mixed_precision(inputs[0]):
+        kernel = self.fused_kernel(inputs[0])
+        if kernel is None and not self.mixed_precision(inputs[0]):
             return super().forward(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
         if reuse is not None and len(reuse.output) != len(inputs[0]):
             raise ValueError(f"reused activations have {len(reuse.output)} rows, the input {len(inputs[0])}")
-        if self.on_amx(inputs[0]):
-            return _AMXMLPFunction.apply(reuse, len(inputs), *inputs, *self.weights())
+        if kernel is not None:
+            return _FusedMLPFunction.apply(kernel, reuse, len(inputs), *inputs, *self.weights())
         return _BiasFreeMLPFunction.apply(self.compute_dtype, reuse, len(inputs), *inputs, *self.weights())

@@ -232,7 +232,8 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
     n_rays = samples.n_rays
     counts = torch.bincount(samples.ray_indices, minlength=n_rays)
     encoding = field.encoding
-    weights = [w.detach().to(torch.bfloat16) for w in field.density_net.weights()]
+    dtype = torch.bfloat16 if field.density_net.on_amx(samples.deltas) else torch.float32  # the kernel's own
+    weights = [w.detach().to(dtype).contiguous() for w in field.density_net.weights()]
     features, outputs, evaluated = fused.extension().density_in_rounds(
         field.normalise(samples.positions(origins, directions)), samples.deltas, counts, encoding.tables.detach(),
         encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND)

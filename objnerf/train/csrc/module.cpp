@@ -20,6 +20,10 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
 std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
                                         bool want_input_grad);
+bool mlp_f32_vectorised();
+torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights);
+std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
+                                            bool want_input_grad);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
@@ -36,8 +40,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("x"), py::arg("weights"));
   m.def("mlp_backward", &mlp_backward, "its backward: [input gradient or empty, weight gradients], float32",
         py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
+  m.def("mlp_f32_vectorised", &mlp_f32_vectorised, "whether the fused float32 MLP (AVX-512) was compiled in");
+  m.def("mlp_forward_f32", &mlp_forward_f32, "bias-free ReLU MLP forward in float32 with AVX-512, a block of rows at a time",
+        py::arg("x"), py::arg("weights"));
+  m.def("mlp_backward_f32", &mlp_backward_f32, "its backward: [input gradient or empty, weight gradients], float32",
+        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
   m.def("density_in_rounds", &density_in_rounds,
-        "early termination's density pass in rounds a ray (fused encoding and AMX MLP): [features, outputs, evaluated]",
+        "early termination's density pass in rounds a ray (fused encoding, AMX or AVX-512 MLP): [features, outputs, evaluated]",
         py::arg("points"), py::arg("deltas"), py::arg("counts"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
         py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"));
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");

@@ -1,0 +1,276 @@
+// The field's bias-free MLPs, forward and backward, in float32 with AVX-512, a block of rows at a
+// time: the fused MLP of csrc/mlp.cpp for CPUs without AMX tiles. objnerf/train/mlp.py states the
+// equations and keeps the plain PyTorch path this is tested against.
+//
+// Why: through torch each layer is one product over every row (a 100 k x 64 float32 matrix is
+// 25.6 MB, beyond L2) followed by a ReLU pass, and the backward reads the hidden layers again and
+// runs a ReLU-mask pass; on a 2-core AVX-512 Xeon without AMX the products and ReLU passes were
+// 38 % of a training step (docs/performance.md, ninth round). Here a block of BLOCK rows goes
+// through every layer while it is in L1/L2, with the ReLU applied to each result as it leaves
+// the registers; the backward computes the block's hidden layers again from the input instead of
+// keeping them (as csrc/mlp.cpp does), so memory sees only the input, the output and their
+// gradients.
+//
+// Every product is C (M x N) (+)= A (M x K) B (K x N), B row-major with N a multiple of 16 (at
+// most 64, four vectors), A read through strides, so the same register-blocked loop serves
+//   the forward    z   = h W^T      (A = h, B = W^T),
+//   the backward   g'  = g W        (A = g, B = W), masked by h > 0 afterwards,
+//   the weights    dW += g^T h      (A = g^T, read through strides; B = h).
+// Products accumulate in float32 in another order than torch's, so results differ from the plain
+// path in the last bits (tests/test_train.py checks both against float64).
+#include <torch/extension.h>
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <new>
+#include <vector>
+#if defined(__AVX512F__)
+#define OBJNERF_AVX512_MLP 1
+#include <immintrin.h>
+#include <omp.h>
+#endif
+
+namespace {
+
+constexpr int MAX_WIDTH = 64;  // every layer's width (padded to 16) must fit four vectors
+constexpr int BLOCK = 64;      // rows a block: its activations (~50 kB a thread) stay in L2
+// rows a register block: 8 for one or two vectors of columns, 4 for three or four, so that each
+// product keeps 8 to 16 accumulators in flight (an FMA's latency is 4 cycles) and at most 21 of the
+// 32 vector registers busy; every M below is a multiple of 8
+constexpr int MAX_ROWS = 8;
+
+int padded16(int64_t n) { return static_cast<int>((n + 15) / 16 * 16); }
+
+template <class T>
+struct CacheLineAllocator {
+  using value_type = T;
+  CacheLineAllocator() = default;
+  template <class U>
+  CacheLineAllocator(const CacheLineAllocator<U>&) {}
+  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
+  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(64)); }
+  bool operator==(const CacheLineAllocator&) const { return true; }
+  bool operator!=(const CacheLineAllocator&) const { return false; }
+};
+template <class T>
+using Lines = std::vector<T, CacheLineAllocator<T>>;
+
+struct Shapes {
+  std::vector<int> width;   // real widths: input, then each layer's output
+  std::vector<int> padded;  // the same, rounded up to 16
+};
+
+Shapes check_shapes(const torch::Tensor& x, const std::vector<torch::Tensor>& weights) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kFloat32 && x.dim() == 2, "mlp_f32: x must be a 2-D float32 CPU tensor");
+  TORCH_CHECK(!weights.empty(), "mlp_f32: no layers");
+  Shapes s;
+  s.width.push_back(static_cast<int>(x.size(1)));
+  for (const auto& w : weights) {
+    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == torch::kFloat32 && w.dim() == 2, "mlp_f32: weights must be 2-D float32 CPU tensors");
+    TORCH_CHECK(w.size(1) == s.width.back(), "mlp_f32: a layer takes ", w.size(1), " inputs, the one before gives ", s.width.back());
+    s.width.push_back(static_cast<int>(w.size(0)));
+  }
+  for (int w : s.width) {
+    TORCH_CHECK(w >= 1 && w <= MAX_WIDTH, "mlp_f32: widths must be 1 to ", MAX_WIDTH, ", got ", w);
+    s.padded.push_back(padded16(w));
+  }
+  return s;
+}
+
+#ifdef OBJNERF_AVX512_MLP
+
+// A layer's weights twice, zero-padded: W^T (in_p x out_p) for the forward, W (out_p x in_p)
+// for the gradient flowing back
+struct PaddedLayer {
+  Lines<float> transposed, plain;
+};
+
+PaddedLayer pad(const torch::Tensor& weight, int in_p, int out_p) {
+  auto w = weight.contiguous();
+  const float* src = w.data_ptr<float>();
+  const int out = static_cast<int>(w.size(0)), in = static_cast<int>(w.size(1));
+  PaddedLayer p{Lines<float>(static_cast<size_t>(in_p) * out_p, 0.0f), Lines<float>(static_cast<size_t>(out_p) * in_p, 0.0f)};
+  for (int o = 0; o < out; ++o)
+    for (int i = 0; i < in; ++i) {
+      p.transposed[static_cast<size_t>(i) * out_p + o] = src[o * in + i];
+      p.plain[static_cast<size_t>(o) * in_p + i] = src[o * in + i];
+    }
+  return p;
+}
+
+// C[m][0..16 NB) (+)= sum_k A(m, k) B[k][..] for the ROWS rows m0 .. m0 + ROWS, A(m, k) at
+// A[m * a_row + k * a_col]; relu: C = max(0, C) as it is stored (torch.relu's NaN and -0: max
+// returns its second operand when either is NaN or both are zeros)
+template <int NB, int ROWS>
+inline void rows_times(const float* A, int64_t a_row, int64_t a_col, const float* B, int K, float* C, int64_t ldc,
+                       bool accumulate, bool relu) {
+  constexpr int NV = NB;
+  __m512 acc[ROWS][NV];
+  for (int r = 0; r < ROWS; ++r)
+    for (int j = 0; j < NV; ++j) acc[r][j] = accumulate ? _mm512_load_ps(C + r * ldc + 16 * j) : _mm512_setzero_ps();
+  for (int k = 0; k < K; ++k) {
+    __m512 b[NV];
+    for (int j = 0; j < NV; ++j) b[j] = _mm512_load_ps(B + static_cast<int64_t>(k) * NV * 16 + 16 * j);
+    for (int r = 0; r < ROWS; ++r) {
+      const __m512 a = _mm512_set1_ps(A[r * a_row + k * a_col]);
+      for (int j = 0; j < NV; ++j) acc[r][j] = _mm512_fmadd_ps(a, b[j], acc[r][j]);
+    }
+  }
+  const __m512 zero = _mm512_setzero_ps();
+  for (int r = 0; r < ROWS; ++r)
+    for (int j = 0; j < NV; ++j) _mm512_store_ps(C + r * ldc + 16 * j, relu ? _mm512_max_ps(zero, acc[r][j]) : acc[r][j]);
+}
+
+// C (M x N, ldc = N) (+)= A (M x K, through strides) B (K x N, row-major); M a multiple of 8
+template <int NB, int ROWS>
+void product_of(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, float* C, bool accumulate,
+                bool relu) {
+  for (int m = 0; m < M; m += ROWS) rows_times<NB, ROWS>(A + m * a_row, a_row, a_col, B, K, C + static_cast<int64_t>(m) * N, N, accumulate, relu);
+}
+
+void product(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, float* C, bool accumulate,
+             bool relu) {
+  switch (N / 16) {
+    case 1: product_of<1, 8>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
+    case 2: product_of<2, 8>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
+    case 3: product_of<3, 4>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
+    default: product_of<4, 4>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
+  }
+}
+
+struct Buffers {
+  std::vector<Lines<float>> hidden;  // h_0 .. h_{L-1}: BLOCK x padded width
+  Lines<float> z, g;                 // a product's result, and the gradient flowing back
+  explicit Buffers(int layers)
+      : hidden(layers, Lines<float>(BLOCK * MAX_WIDTH, 0.0f)), z(BLOCK * MAX_WIDTH, 0.0f), g(BLOCK * MAX_WIDTH, 0.0f) {}
+};
+
+// rows [row0, row0 + rows) of src (N x width) into dst (BLOCK x padded), zeros elsewhere
+void load_rows(const float* src, int width, int64_t row0, int rows, int padded, float* dst) {
+  std::memset(dst, 0, sizeof(float) * BLOCK * padded);
+  for (int r = 0; r < rows; ++r) std::memcpy(dst + r * padded, src + (row0 + r) * width, sizeof(float) * width);
+}
+
+// h_0 .. h_{L-1} of the block (the last layer's product too, into b.z, unless `backward`)
+void forward_block(const float* x, int64_t row0, int rows, const Shapes& s, const std::vector<PaddedLayer>& layers,
+                   Buffers& b, bool backward) {
+  const int L = static_cast<int>(layers.size());
+  load_rows(x, s.width[0], row0, rows, s.padded[0], b.hidden[0].data());
+  const int m = (rows + MAX_ROWS - 1) / MAX_ROWS * MAX_ROWS;
+  for (int l = 0; l < L; ++l) {
+    if (l == L - 1 && backward) break;
+    float* out = l < L - 1 ? b.hidden[l + 1].data() : b.z.data();
+    product(m, s.padded[l + 1], s.padded[l], b.hidden[l].data(), s.padded[l], 1, layers[l].transposed.data(), out, false, l < L - 1);
+  }
+}
+
+#endif  // OBJNERF_AVX512_MLP
+
+}  // namespace
+
+bool mlp_f32_vectorised() {
+#ifdef OBJNERF_AVX512_MLP
+  return true;
+#else
+  return false;
+#endif
+}
+
+// The MLP's output (N x out) for x (N x in) and weights (out x in each), all float32.
+torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights) {
+  const Shapes s = check_shapes(x, weights);
+  TORCH_CHECK(mlp_f32_vectorised(), "mlp_f32: this build has no AVX-512");
+  x = x.contiguous();
+  const int64_t n = x.size(0);
+  auto out = torch::empty({n, s.width.back()}, x.options());
+#ifdef OBJNERF_AVX512_MLP
+  std::vector<PaddedLayer> layers;
+  for (size_t l = 0; l < weights.size(); ++l) layers.push_back(pad(weights[l], s.padded[l], s.padded[l + 1]));
+  const float* xp = x.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int n_out = s.width.back(), n_out_padded = s.padded.back();
+  const int64_t blocks = (n + BLOCK - 1) / BLOCK;
+#pragma omp parallel if (blocks > 1)
+  {
+    Buffers b(static_cast<int>(weights.size()));
+#pragma omp for schedule(static)
+    for (int64_t block = 0; block < blocks; ++block) {
+      const int64_t row0 = block * BLOCK;
+      const int rows = static_cast<int>(std::min<int64_t>(BLOCK, n - row0));
+      forward_block(xp, row0, rows, s, layers, b, false);
+      for (int r = 0; r < rows; ++r) std::memcpy(op + (row0 + r) * n_out, b.z.data() + r * n_out_padded, n_out * sizeof(float));
+    }
+  }
+#endif
+  return out;
+}
+
+// [the input's gradient (N x in; empty unless want_input_grad), each weight's gradient (out x in)]
+// for the output's gradient grad_out (N x out), all float32.
+std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
+                                            bool want_input_grad) {
+  const Shapes s = check_shapes(x, weights);
+  TORCH_CHECK(mlp_f32_vectorised(), "mlp_f32: this build has no AVX-512");
+  TORCH_CHECK(grad_out.scalar_type() == torch::kFloat32 && grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
+                  grad_out.size(1) == s.width.back(), "mlp_f32: grad_out must be float32, N x ", s.width.back());
+  x = x.contiguous();
+  grad_out = grad_out.contiguous();
+  const int64_t n = x.size(0);
+  const int L = static_cast<int>(weights.size());
+  auto grad_x = want_input_grad ? torch::empty({n, s.width[0]}, x.options()) : torch::Tensor();
+  std::vector<torch::Tensor> result{grad_x};
+#ifdef OBJNERF_AVX512_MLP
+  std::vector<PaddedLayer> layers;
+  for (int l = 0; l < L; ++l) layers.push_back(pad(weights[l], s.padded[l], s.padded[l + 1]));
+  const float* xp = x.data_ptr<float>();
+  const float* gp = grad_out.data_ptr<float>();
+  float* gxp = want_input_grad ? grad_x.data_ptr<float>() : nullptr;
+  const int64_t blocks = (n + BLOCK - 1) / BLOCK;
+  const int threads = blocks > 1 ? omp_get_max_threads() : 1;
+  // each thread's weight gradients (padded out x padded in), summed in thread order afterwards,
+  // so that a run's result does not depend on which thread finished first
+  std::vector<std::vector<Lines<float>>> partial(threads);
+#pragma omp parallel num_threads(threads)
+  {
+    Buffers b(L);
+    auto& dw = partial[omp_get_thread_num()];
+    for (int l = 0; l < L; ++l) dw.emplace_back(static_cast<size_t>(s.padded[l + 1]) * s.padded[l], 0.0f);
+#pragma omp for schedule(static)
+    for (int64_t block = 0; block < blocks; ++block) {
+      const int64_t row0 = block * BLOCK;
+      const int rows = static_cast<int>(std::min<int64_t>(BLOCK, n - row0));
+      const int m = (rows + MAX_ROWS - 1) / MAX_ROWS * MAX_ROWS;
+      forward_block(xp, row0, rows, s, layers, b, true);
+      load_rows(gp, s.width[L], row0, rows, s.padded[L], b.g.data());
+      for (int l = L - 1; l >= 0; --l) {
+        const int in = s.padded[l], out = s.padded[l + 1];
+        // dLoss/dW_l += g^T h_{l-1}: A(o, r) = g[r][o], contracted over the block's rows
+        product(out, in, rows, b.g.data(), 1, out, b.hidden[l].data(), dw[l].data(), true, false);
+        if (l == 0 && !want_input_grad) break;
+        // the gradient flowing into the layer: g W_l (rows x in), then the ReLU's mask h > 0
+        product(m, in, out, b.g.data(), out, 1, layers[l].plain.data(), b.z.data(), false, false);
+        if (l > 0) {
+          const float* h = b.hidden[l].data();
+          float* g = b.g.data();
+          for (int i = 0; i < m * in; i += 16) {
+            const __mmask16 live = _mm512_cmp_ps_mask(_mm512_load_ps(h + i), _mm512_setzero_ps(), _CMP_GT_OQ);
+            _mm512_store_ps(g + i, _mm512_maskz_mov_ps(live, _mm512_load_ps(b.z.data() + i)));
+          }
+        } else {
+          for (int r = 0; r < rows; ++r)
+            std::memcpy(gxp + (row0 + r) * s.width[0], b.z.data() + r * in, s.width[0] * sizeof(float));
+        }
+      }
+    }
+  }
+  for (int l = 0; l < L; ++l) {
+    auto grad_w = torch::zeros({s.width[l + 1], s.width[l]}, x.options());
+    float* gw = grad_w.data_ptr<float>();
+    for (int t = 0; t < threads; ++t)
+      for (int o = 0; o < s.width[l + 1]; ++o)
+        for (int i = 0; i < s.width[l]; ++i) gw[o * s.width[l] + i] += partial[t][l][o * s.padded[l] + i];
+    result.push_back(grad_w);
+  }
+#endif
+  return result;
+}
