@@ -440,14 +440,12 @@ def _mlp_outputs_and_grads(mlp, blocks, upstream):
     return [out.detach()] + [b.grad for b in blocks] + [p.grad.clone() for p in mlp.parameters()]
 
 
-def test_mlp_explicit_backward_in_float64_against_autograd():
-    """The MLP's hand-written backward (``objnerf/train/mlp.py``), run in float64 on an input
-    given as two column blocks: autograd's float64 gradients of the concatenated input (up to
-    the float32 weights and outputs)."""
+def _assert_matches_float64_autograd(mlp, tolerance: float) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """``mlp`` (widths 31-64-64-3) on a 5000-row input given as two column blocks against
+    autograd's float64 gradients of the concatenated input, each output and gradient within
+    ``tolerance`` relative; returns the input, the upstream gradient and what ``mlp`` gave."""
     from objnerf.train.mlp import BiasFreeMLP
 
-    torch.manual_seed(0)
-    mlp = BiasFreeMLP([31, 64, 64, 3], torch.float64)
     wide = BiasFreeMLP([31, 64, 64, 3]).double()
     wide.load_state_dict(mlp.state_dict())
     x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
@@ -456,7 +454,19 @@ def test_mlp_explicit_backward_in_float64_against_autograd():
     expected[1:2] = [expected[1][:, :15], expected[1][:, 15:]]
     assert all(g.dtype == torch.float32 for g in got) and len(got) == len(expected)
     for g, e in zip(got, expected):
-        assert float((g.double() - e).norm() / e.norm()) <= 1e-6
+        assert float((g.double() - e).norm() / e.norm()) <= tolerance
+    return x, upstream, got
+
+
+def test_mlp_explicit_backward_in_float64_against_autograd():
+    """The MLP's hand-written backward (``objnerf/train/mlp.py``), run in float64 on an input
+    given as two column blocks: autograd's float64 gradients of the concatenated input (up to
+    the float32 weights and outputs)."""
+    from objnerf.train.mlp import BiasFreeMLP
+
+    torch.manual_seed(0)
+    mlp = BiasFreeMLP([31, 64, 64, 3], torch.float64)
+    x, upstream, got = _assert_matches_float64_autograd(mlp, 1e-6)
     # a block without grad gets none, and the others are unchanged
     view = x[:, 15:].clone()
     features = x[:, :15].clone().requires_grad_(True)
@@ -527,16 +537,7 @@ def test_the_float32_mlp_kernel_against_float64():
     assert field.density_net.fused_kernel(torch.zeros(1, 4)) == ("amx" if amx_mlp_here() else "avx512")
     ext = fused.extension()
     torch.manual_seed(0)
-    mlp = BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512")
-    wide = BiasFreeMLP([31, 64, 64, 3]).double()
-    wide.load_state_dict(mlp.state_dict())
-    x, upstream = torch.randn(5000, 31), torch.randn(5000, 3)
-    got = _mlp_outputs_and_grads(mlp, [x[:, :15], x[:, 15:]], upstream)
-    expected = _mlp_outputs_and_grads(wide, [x.double()], upstream.double())
-    expected[1:2] = [expected[1][:, :15], expected[1][:, 15:]]
-    assert all(g.dtype == torch.float32 for g in got) and len(got) == len(expected)
-    for g, e in zip(got, expected):
-        assert float((g.double() - e).norm() / e.norm()) <= 1e-5
+    _assert_matches_float64_autograd(BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512"), 1e-5)
     for widths, rows in [([5, 16, 7], 65), ([32, 64, 16], 1), ([17, 33, 64, 1], 300), ([64, 64], 128)]:
         weights = [torch.randn(o, i) / i ** 0.5 for i, o in zip(widths[:-1], widths[1:])]
         x, upstream = torch.randn(rows, widths[0]), torch.randn(rows, widths[-1])

@@ -32,6 +32,7 @@ import torch
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
 SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "subnormals.cpp", "module.cpp")]
+HEADERS = [Path(__file__).resolve().parent / "csrc" / "mlp_common.h"]  # in the build key, not compiled alone
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
@@ -63,7 +64,7 @@ def compiler_version() -> str:
 def build_key() -> str:
     """A short hash of everything the compiled kernels depend on (module docstring)."""
     parts = [cpu_features(), compiler_version(), " ".join(CFLAGS + LDFLAGS), torch.__version__,
-             *(source.read_text() for source in SOURCES)]
+             *(source.read_text() for source in SOURCES + HEADERS)]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:12]
 
 

@@ -18,6 +18,7 @@
 // over different dimensions: g W (over a layer's outputs) and g^T h (over the rows), so g is laid
 // out twice: row-major for the first, and pairs of rows transposed for the second.
 #include <torch/extension.h>
+#include "mlp_common.h"
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
@@ -33,47 +34,15 @@
 
 namespace {
 
-constexpr int MAX_WIDTH = 64;  // every layer's width (padded to 16) must fit four 16-column tiles
 constexpr int BLOCK = 128;     // rows a block: its activations (~150 kB a thread) stay in L2
 
-int padded16(int64_t n) { return static_cast<int>((n + 15) / 16 * 16); }
-
-// Buffers aligned to cache lines: a 64-byte load or store that straddles two lines costs about
-// three aligned ones here (measured on the conversions below)
-template <class T>
-struct CacheLineAllocator {
-  using value_type = T;
-  CacheLineAllocator() = default;
-  template <class U>
-  CacheLineAllocator(const CacheLineAllocator<U>&) {}
-  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
-  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(64)); }
-  bool operator==(const CacheLineAllocator&) const { return true; }
-  bool operator!=(const CacheLineAllocator&) const { return false; }
-};
-template <class T>
-using Lines = std::vector<T, CacheLineAllocator<T>>;
-
-struct Shapes {
-  std::vector<int> width;   // real widths: input, then each layer's output
-  std::vector<int> padded;  // the same, rounded up to 16
-};
+using objnerf_mlp::Lines;
+using objnerf_mlp::MAX_WIDTH;
+using objnerf_mlp::padded16;
+using objnerf_mlp::Shapes;
 
 Shapes check_shapes(const torch::Tensor& x, const std::vector<torch::Tensor>& weights) {
-  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kFloat32 && x.dim() == 2, "mlp: x must be a 2-D float32 CPU tensor");
-  TORCH_CHECK(!weights.empty(), "mlp: no layers");
-  Shapes s;
-  s.width.push_back(static_cast<int>(x.size(1)));
-  for (const auto& w : weights) {
-    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == torch::kBFloat16 && w.dim() == 2, "mlp: weights must be 2-D bfloat16 CPU tensors");
-    TORCH_CHECK(w.size(1) == s.width.back(), "mlp: a layer takes ", w.size(1), " inputs, the one before gives ", s.width.back());
-    s.width.push_back(static_cast<int>(w.size(0)));
-  }
-  for (int w : s.width) {
-    TORCH_CHECK(w >= 1 && w <= MAX_WIDTH, "mlp: widths must be 1 to ", MAX_WIDTH, ", got ", w);
-    s.padded.push_back(padded16(w));
-  }
-  return s;
+  return objnerf_mlp::check_shapes(x, weights, torch::kBFloat16, "mlp");
 }
 
 #ifdef OBJNERF_AMX

@@ -19,6 +19,7 @@
 // Products accumulate in float32 in another order than torch's, so results differ from the plain
 // path in the last bits (tests/test_train.py checks both against float64).
 #include <torch/extension.h>
+#include "mlp_common.h"
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
@@ -32,49 +33,19 @@
 
 namespace {
 
-constexpr int MAX_WIDTH = 64;  // every layer's width (padded to 16) must fit four vectors
 constexpr int BLOCK = 64;      // rows a block: its activations (~50 kB a thread) stay in L2
 // rows a register block: 8 for one or two vectors of columns, 4 for three or four, so that each
 // product keeps 8 to 16 accumulators in flight (an FMA's latency is 4 cycles) and at most 21 of the
 // 32 vector registers busy; every M below is a multiple of 8
 constexpr int MAX_ROWS = 8;
 
-int padded16(int64_t n) { return static_cast<int>((n + 15) / 16 * 16); }
-
-template <class T>
-struct CacheLineAllocator {
-  using value_type = T;
-  CacheLineAllocator() = default;
-  template <class U>
-  CacheLineAllocator(const CacheLineAllocator<U>&) {}
-  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
-  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(64)); }
-  bool operator==(const CacheLineAllocator&) const { return true; }
-  bool operator!=(const CacheLineAllocator&) const { return false; }
-};
-template <class T>
-using Lines = std::vector<T, CacheLineAllocator<T>>;
-
-struct Shapes {
-  std::vector<int> width;   // real widths: input, then each layer's output
-  std::vector<int> padded;  // the same, rounded up to 16
-};
+using objnerf_mlp::Lines;
+using objnerf_mlp::MAX_WIDTH;
+using objnerf_mlp::padded16;
+using objnerf_mlp::Shapes;
 
 Shapes check_shapes(const torch::Tensor& x, const std::vector<torch::Tensor>& weights) {
-  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kFloat32 && x.dim() == 2, "mlp_f32: x must be a 2-D float32 CPU tensor");
-  TORCH_CHECK(!weights.empty(), "mlp_f32: no layers");
-  Shapes s;
-  s.width.push_back(static_cast<int>(x.size(1)));
-  for (const auto& w : weights) {
-    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == torch::kFloat32 && w.dim() == 2, "mlp_f32: weights must be 2-D float32 CPU tensors");
-    TORCH_CHECK(w.size(1) == s.width.back(), "mlp_f32: a layer takes ", w.size(1), " inputs, the one before gives ", s.width.back());
-    s.width.push_back(static_cast<int>(w.size(0)));
-  }
-  for (int w : s.width) {
-    TORCH_CHECK(w >= 1 && w <= MAX_WIDTH, "mlp_f32: widths must be 1 to ", MAX_WIDTH, ", got ", w);
-    s.padded.push_back(padded16(w));
-  }
-  return s;
+  return objnerf_mlp::check_shapes(x, weights, torch::kFloat32, "mlp_f32");
 }
 
 #ifdef OBJNERF_AVX512_MLP
