@@ -53,4 +53,33 @@ inline Shapes check_shapes(const torch::Tensor& x, const std::vector<torch::Tens
   return s;
 }
 
+// grad_out: N x out float32, for x (N x in) through the MLP of shapes s
+inline void check_grad_out(const torch::Tensor& grad_out, const torch::Tensor& x, const Shapes& s, const char* name) {
+  TORCH_CHECK(grad_out.scalar_type() == torch::kFloat32 && grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
+                  grad_out.size(1) == s.width.back(), name, ": grad_out must be float32, N x ", s.width.back());
+}
+
+// Each thread's weight gradients, a padded out x padded in buffer a layer, summed in thread order
+// at the end so that a run's result does not depend on which thread finished first
+using ThreadGradients = std::vector<std::vector<Lines<float>>>;
+
+inline std::vector<Lines<float>> zero_weight_gradients(const Shapes& s) {
+  std::vector<Lines<float>> dw;
+  for (size_t l = 0; l + 1 < s.padded.size(); ++l) dw.emplace_back(static_cast<size_t>(s.padded[l + 1]) * s.padded[l], 0.0f);
+  return dw;
+}
+
+// The threads' gradients of each layer summed in thread order, unpadded (out x in), appended to result
+inline void append_weight_gradients(const ThreadGradients& partial, const Shapes& s, const torch::TensorOptions& options,
+                                    std::vector<torch::Tensor>& result) {
+  for (size_t l = 0; l + 1 < s.width.size(); ++l) {
+    auto grad_w = torch::zeros({s.width[l + 1], s.width[l]}, options);
+    float* gw = grad_w.data_ptr<float>();
+    for (const auto& thread : partial)
+      for (int o = 0; o < s.width[l + 1]; ++o)
+        for (int i = 0; i < s.width[l]; ++i) gw[o * s.width[l] + i] += thread[l][o * s.padded[l] + i];
+    result.push_back(grad_w);
+  }
+}
+
 }  // namespace objnerf_mlp

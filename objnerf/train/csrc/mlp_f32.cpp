@@ -182,8 +182,7 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
                                             bool want_input_grad) {
   const Shapes s = check_shapes(x, weights);
   TORCH_CHECK(mlp_f32_vectorised(), "mlp_f32: this build has no AVX-512");
-  TORCH_CHECK(grad_out.scalar_type() == torch::kFloat32 && grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
-                  grad_out.size(1) == s.width.back(), "mlp_f32: grad_out must be float32, N x ", s.width.back());
+  objnerf_mlp::check_grad_out(grad_out, x, s, "mlp_f32");
   x = x.contiguous();
   grad_out = grad_out.contiguous();
   const int64_t n = x.size(0);
@@ -198,14 +197,11 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
   float* gxp = want_input_grad ? grad_x.data_ptr<float>() : nullptr;
   const int64_t blocks = (n + BLOCK - 1) / BLOCK;
   const int threads = blocks > 1 ? omp_get_max_threads() : 1;
-  // each thread's weight gradients (padded out x padded in), summed in thread order afterwards,
-  // so that a run's result does not depend on which thread finished first
-  std::vector<std::vector<Lines<float>>> partial(threads);
+  objnerf_mlp::ThreadGradients partial(threads);  // summed in thread order: deterministic
 #pragma omp parallel num_threads(threads)
   {
     Buffers b(L);
-    auto& dw = partial[omp_get_thread_num()];
-    for (int l = 0; l < L; ++l) dw.emplace_back(static_cast<size_t>(s.padded[l + 1]) * s.padded[l], 0.0f);
+    auto& dw = partial[omp_get_thread_num()] = objnerf_mlp::zero_weight_gradients(s);
 #pragma omp for schedule(static)
     for (int64_t block = 0; block < blocks; ++block) {
       const int64_t row0 = block * BLOCK;
@@ -234,14 +230,7 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
       }
     }
   }
-  for (int l = 0; l < L; ++l) {
-    auto grad_w = torch::zeros({s.width[l + 1], s.width[l]}, x.options());
-    float* gw = grad_w.data_ptr<float>();
-    for (int t = 0; t < threads; ++t)
-      for (int o = 0; o < s.width[l + 1]; ++o)
-        for (int i = 0; i < s.width[l]; ++i) gw[o * s.width[l] + i] += partial[t][l][o * s.padded[l] + i];
-    result.push_back(grad_w);
-  }
+  objnerf_mlp::append_weight_gradients(partial, s, x.options(), result);
 #endif
   return result;
 }
