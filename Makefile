@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.objnerf-installed
 CORES ?= all
 
-.PHONY: env reproduce test bench clean-results
+.PHONY: env reproduce test bench bench-spread clean-results
 
 env: $(STAMP)
 
@@ -31,6 +31,12 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m objnerf.bench out=results/bench.json
+
+# the bench BENCH_RUNS times in a row, then their median and spread beside issue 14's targets
+BENCH_RUNS ?= 3
+bench-spread: $(STAMP)
+	for i in $$(seq $(BENCH_RUNS)); do $(BIN)/python -m objnerf.bench out=results/bench-$$i.json || exit 1; done
+	set -o pipefail; $(BIN)/python -m objnerf.bench_spread $$(seq -f 'results/bench-%g.json' $(BENCH_RUNS)) | tee results/bench-spread.md
 
 clean-results:
 	rm -rf results/* .snakemake

@@ -239,6 +239,8 @@ class TrainSettings:
     occupancy_resolution: int = MISSING
     occupancy_update_every: int = MISSING
     occupancy_update_every_step_until: int = MISSING
+    occupancy_refresh_all_until: int = MISSING  # from this step on, refreshes evaluate ...
+    occupancy_refresh_unoccupied_share: float = MISSING  # ... every occupied cell and this share of the others
     occupancy_decay: float = MISSING
     occupancy_threshold: float = MISSING
     mlp_width: int = MISSING

@@ -188,6 +188,61 @@ def test_occupancy_grid_update_rule():
     assert restored.warm and torch.equal(restored.occupied, grid.occupied)
 
 
+class RecordingHalfSpaceField:
+    """Density ``inside`` where x < 0.5, else ``outside``; keeps every position it was asked."""
+
+    def __init__(self, inside: float, outside: float):
+        self.inside, self.outside, self.asked = inside, outside, []
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        self.asked.append(positions.clone())
+        return torch.where(positions[:, 0] < 0.5, self.inside, self.outside)
+
+
+def test_a_partial_occupancy_refresh_evaluates_the_occupied_cells_and_a_share_of_the_others():
+    aabb = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    step, decay = 0.01, 0.9
+
+    def warm_grid() -> OccupancyGrid:
+        grid = OccupancyGrid(aabb, 8, step, decay=decay, threshold_opacity=0.01)
+        grid.update(RecordingHalfSpaceField(100.0, 0.5), torch.Generator().manual_seed(0))
+        return grid
+
+    grid = warm_grid()
+    x_cell = torch.arange(512) % 8
+    assert torch.equal(grid.occupied, x_cell < 4)  # 0.5 is below the threshold (about 1.005)
+    field = RecordingHalfSpaceField(200.0, 0.7)
+    grid.update(field, torch.Generator().manual_seed(1), unoccupied_share=0.25)
+    evaluated = torch.zeros(512, dtype=torch.bool)
+    cells = grid.cell_index(torch.cat(field.asked))
+    evaluated[cells] = True
+    assert len(cells) == int(evaluated.sum())  # each evaluated cell once
+    assert evaluated[x_cell < 4].all()  # every occupied cell
+    others = int(evaluated[x_cell >= 4].sum())
+    assert 32 < others < 96  # of 256 cells, each with probability 1/4 (mean 64, sd 6.9)
+    # evaluated: max(decay x estimate, fresh); the others only decay
+    assert torch.equal(grid.density[x_cell < 4], torch.full((256,), 200.0))
+    assert torch.allclose(grid.density[evaluated & (x_cell >= 4)], torch.tensor(0.7))
+    assert torch.allclose(grid.density[~evaluated], torch.tensor(decay * 0.5))
+    assert torch.equal(grid.occupied, x_cell < 4)
+
+    again = warm_grid()  # the same generator state draws the same cells
+    repeat = RecordingHalfSpaceField(200.0, 0.7)
+    again.update(repeat, torch.Generator().manual_seed(1), unoccupied_share=0.25)
+    assert torch.equal(torch.cat(repeat.asked), torch.cat(field.asked)) and torch.equal(again.density, grid.density)
+
+    full = warm_grid()  # share 1: every cell, as update() without it
+    every = RecordingHalfSpaceField(200.0, 0.7)
+    full.update(every, torch.Generator().manual_seed(1), unoccupied_share=1.0)
+    assert torch.equal(torch.sort(full.cell_index(torch.cat(every.asked))).values, torch.arange(512))
+    cold = OccupancyGrid(aabb, 8, step, decay=decay, threshold_opacity=0.01)  # not warm: every cell
+    first = RecordingHalfSpaceField(200.0, 0.7)
+    cold.update(first, torch.Generator().manual_seed(1), unoccupied_share=0.25)
+    assert len(torch.cat(first.asked)) == 512
+    with pytest.raises(ValueError, match="unoccupied_share"):
+        grid.update(field, torch.Generator(), unoccupied_share=0.0)
+
+
 def test_point_triangle_distance_against_dense_sampling():
     """Against the minimum over a dense barycentric sampling of each triangle (an upper bound
     that converges to the distance), for points above faces, beyond edges and past corners."""

@@ -810,6 +810,39 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
     speedup = bench["mlp_bfloat16_speedup"]  # null where the MLPs run in float32 anyway
     assert (speedup is None) == (not (fused_kernels_here("auto") and fast_bfloat16_here()))
     assert speedup is None or speedup > 0
+    _check_the_spread_of_bench_runs(bench, tmp_path)
+
+
+def _check_the_spread_of_bench_runs(bench: dict, tmp_path: Path) -> None:
+    """``python -m objnerf.bench_spread`` on this real result and two copies of it with other
+    schedules: the medians, minima and maxima, the targets judged on full runs only, and runs
+    from another machine refused."""
+    from objnerf import bench_spread
+
+    seconds = bench["paper_schedule_s"]
+    runs = [bench, {**bench, "paper_schedule_s": 3 * seconds}, {**bench, "paper_schedule_s": 2 * seconds}]
+    paths = [tmp_path / f"run{i}.json" for i in range(3)]
+    for path, run in zip(paths, runs):
+        path.write_text(json.dumps(run))
+    result = run_stage("objnerf.bench_spread", *map(str, paths))
+    assert result.returncode == 0, result.stderr
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in result.stdout.splitlines() if line.startswith("| ")}
+    assert rows["paper_schedule_s"] == [f"{2 * seconds:.1f}", f"{seconds:.1f}", f"{3 * seconds:.1f}", "<= 120.0", ""]
+    assert rows["peak_rss_mb"][:3] == [f"{bench['peak_rss_mb']:,.0f}"] * 3
+    assert rows["time_to_quality_s"][0] == "null in 3 of 3 runs (not reached)"
+    assert bench["machine"] in result.stdout
+
+    full = [{**run, "paper_schedule": {**run["paper_schedule"], "steps": 2000}, "paper_schedule_s": s}
+            for run, s in zip(runs, (100.0, 130.0, 110.0))]
+    judged = {line.split("|")[1].strip(): line.split("|")[-2].strip() for line in bench_spread.table(full, 2000).splitlines()
+              if line.startswith("| ")}
+    assert judged["paper_schedule_s"] == "yes" and judged["time_to_quality_s"] == "no"  # median 110 s; never reached
+    assert judged["peak_rss_mb"] == ("yes" if bench["peak_rss_mb"] <= 2000 else "no")
+    assert judged["train_samples_per_s, reference"] == ""  # no target
+    paths[1].write_text(json.dumps({**bench, "machine": "another machine"}))
+    refused = run_stage("objnerf.bench_spread", *map(str, paths))
+    assert refused.returncode != 0 and "differ in their machine" in refused.stderr
 
 
 def test_the_mask_robust_mode_never_reads_the_true_masks(cup_close: Path, tmp_path: Path):

@@ -16,6 +16,7 @@ train:
   # than its fewer samples save (conf/train/default.yaml)
   occupancy_resolution: 32
   occupancy_update_every_step_until: 64
+  occupancy_refresh_unoccupied_share: 1.0   # every cell at every refresh, as these profiles were measured
 eval:
   previews: 2
 experiments:

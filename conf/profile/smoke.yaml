@@ -21,6 +21,7 @@ train:
   # 4096-ray steps; conf/train/default.yaml)
   occupancy_resolution: 16
   occupancy_update_every_step_until: 64
+  occupancy_refresh_unoccupied_share: 1.0   # every cell at every refresh, as these profiles were measured
   checkpoint_every: 400
   field:
     levels: 8

@@ -50,6 +50,17 @@ occupancy_update_every: 16    # Instant-NGP
 # and 0.43 with a 200-step warm-up. 16 at 4096-ray steps (each a 64^3 refresh of 262 k points;
 # the same rays as 64 steps of 1024): the bluebell kept its stems (above).
 occupancy_update_every_step_until: 16
+# ours, after Instant-NGP (which from step 256 evaluates a quarter of the cells drawn uniformly
+# and a quarter drawn among the occupied): from step occupancy_refresh_all_until on, a refresh
+# evaluates every occupied cell and this share of the others, drawn at random; the rest only
+# decay. On the bench's cup: 2000 steps of 4096 rays 4.5 % faster (414.9 against 434.4 s on a
+# 2-core Skylake-SP), depth MAE 0.112 against 0.117 cm, IoU 99.16 against 99.18 %; the
+# bluebell 8 % faster, its IoU within seed noise (docs/performance.md, tenth round). From the
+# first refresh on, partial refreshes lost a stretch of the cup's wall (0.594 cm, fifth round):
+# the field must have its shape first.
+# 1: every refresh evaluates every cell (the profiles' small grids: nothing to save).
+occupancy_refresh_all_until: 256
+occupancy_refresh_unoccupied_share: 0.25
 occupancy_decay: 0.95         # Instant-NGP: each update decays a cell's density estimate by this
 occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacity over one step exceeds this
 mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs

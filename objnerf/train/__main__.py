@@ -54,9 +54,13 @@ def check_config(cfg: DictConfig) -> None:
                 "occupancy_update_every", "mlp_width"):
         if t[key] < 1:
             raise ConfigError(f"train.{key}", f"must be at least 1, got {t[key]}")
-    for key in ("depth_weight", "surface_colour_weight", "positive_opacity_weight", "threads", "occupancy_update_every_step_until"):
+    for key in ("depth_weight", "surface_colour_weight", "positive_opacity_weight", "threads", "occupancy_update_every_step_until",
+                "occupancy_refresh_all_until"):
         if t[key] < 0:
             raise ConfigError(f"train.{key}", f"must be at least 0, got {t[key]}")
+    if not 0 < t.occupancy_refresh_unoccupied_share <= 1:
+        raise ConfigError("train.occupancy_refresh_unoccupied_share",
+                          f"must be in (0, 1] (1: every refresh evaluates every cell), got {t.occupancy_refresh_unoccupied_share}")
     if t.samples_per_step is not None and t.samples_per_step < 1:
         raise ConfigError("train.samples_per_step", f"must be null (a fixed rays_per_step) or at least 1, got {t.samples_per_step}")
     if t.positive_fraction is not None and not 0 < t.positive_fraction < 1:

@@ -156,12 +156,14 @@ class Trainer:
 
     def finish_step(self) -> bool:
         """Count the step and refresh the occupancy grid when due (after each of the first
-        ``occupancy_update_every_step_until`` steps, then every ``occupancy_update_every``); True
-        if it was refreshed."""
+        ``occupancy_update_every_step_until`` steps, then every ``occupancy_update_every``;
+        from step ``occupancy_refresh_all_until`` on, every occupied cell and a share
+        ``occupancy_refresh_unoccupied_share`` of the others); True if it was refreshed."""
         self.step_index += 1
         cfg = self.cfg.train
         if self.step_index < cfg.occupancy_update_every_step_until or self.step_index % cfg.occupancy_update_every == 0:
-            self.grid.update(self.field, self.generator)
+            share = cfg.occupancy_refresh_unoccupied_share if self.step_index >= cfg.occupancy_refresh_all_until else 1.0
+            self.grid.update(self.field, self.generator, unoccupied_share=share)
             return True
         return False
 
