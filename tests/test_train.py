@@ -390,9 +390,10 @@ def test_fused_encoding_matches_the_reference(features: int, random_points: int)
 
 @pytest.mark.parametrize("log2_table_size, random_points", [(12, 5000), (12, 3), (19, 2000)])
 def test_vectorised_encoding_is_the_scalar_kernel_to_the_bit(log2_table_size: int, random_points: int):
-    """The AVX-512 forward and backward (F = 2, sixteen points in lanes) give the scalar loops'
-    results bit for bit: the same roundings in the same order. Points on cell boundaries, the
-    box's faces and corners, -0.0, a count that is not a multiple of 16 (the scalar tail), and
+    """The vector forward and backward (F = 2; with AVX-512 sixteen points in lanes, with AVX2
+    only eight) give the scalar loops' results bit for bit: the same roundings in the same
+    order. Points on cell boundaries, the box's faces and corners, -0.0, counts that are not
+    multiples of 16 or 8 (the scalar tail), and
     the default 2^19 tables; the backward with and without the points' gradient. The tables'
     gradient is also checked against the plain PyTorch reference (the test above checks the
     points' gradient against it)."""
@@ -400,7 +401,9 @@ def test_vectorised_encoding_is_the_scalar_kernel_to_the_bit(log2_table_size: in
 
     assert fused.available(), "the fused extension must build here (make builds it at install time)"
     ext = fused.extension()
-    assert ext.vectorised() == ("avx512f" in fused.cpu_features().split()), "a build for this CPU holds the AVX-512 paths exactly when it has them"
+    features = fused.cpu_features().split()
+    expected = "avx512" if "avx512f" in features else "avx2" if "avx2" in features else ""
+    assert ext.vector_isa() == expected, "a build for this CPU holds the widest vector paths it has instructions for"
     config = HashGridConfig(levels=16 if log2_table_size == 19 else 8, log2_table_size=log2_table_size, features_per_level=2,
                             base_resolution=16 if log2_table_size == 19 else 4, finest_resolution=2048 if log2_table_size == 19 else 256)
     resolutions = config.resolutions()
@@ -518,27 +521,38 @@ def test_mlp_in_bfloat16_against_a_float64_emulation(kernel: str):
         assert float((g.double() - e).norm() / e.norm()) <= tolerance
 
 
-def test_the_float32_mlp_kernel_against_float64():
-    """The fused float32 kernel (``csrc/mlp_f32.cpp``, AVX-512; the fused MLP where the CPU has
-    no AMX) against autograd in float64: outputs and gradients within 1e-5 relative, through
-    ``BiasFreeMLP`` on an input given as two column blocks and straight through the extension on
-    widths that are not multiples of 16, a single row and row counts past a block of 64; a NaN
-    stays in its row; the fused field picks it exactly where it is built and there is no AMX."""
+CPU_FEATURES_OF_FLOAT32_KERNEL = {"avx512": ("avx512f",), "avx2": ("avx2", "fma")}
+
+
+@pytest.mark.parametrize("kernel", ["avx512", "avx2"])
+def test_the_float32_mlp_kernel_against_float64(kernel: str):
+    """Each fused float32 kernel (``csrc/mlp_f32.cpp``, AVX-512 or AVX2; the fused MLP where the
+    CPU has no AMX) against autograd in float64: outputs and gradients within 1e-5 relative,
+    through ``BiasFreeMLP`` on an input given as two column blocks and straight through the
+    extension on widths that are not multiples of 16, a single row and row counts past a block of
+    64; a NaN stays in its row. A kernel is built exactly where the CPU has its instructions (a
+    clear error elsewhere), the fused field picks the fastest built, and where both are built they
+    give the same bits."""
     from objnerf.train import fused
     from objnerf.train.field import ObjectField
-    from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here, avx512_mlp_here
+    from objnerf.train.mlp import FUSED_FLOAT32_KERNELS, BiasFreeMLP, amx_mlp_here, float32_kernels_here
 
-    assert avx512_mlp_here() == (fused.available() and "avx512f" in fused.cpu_features().split())
-    if not avx512_mlp_here():
-        with pytest.raises(ValueError, match="AVX-512"):
-            BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512")
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    features = fused.cpu_features().split()
+    expected = tuple(k for k in FUSED_FLOAT32_KERNELS if all(f in features for f in CPU_FEATURES_OF_FLOAT32_KERNEL[k]))
+    assert float32_kernels_here() == expected, "a build for this CPU holds exactly the kernels it has instructions for"
+    if kernel not in float32_kernels_here():
+        with pytest.raises(ValueError, match="not built here"):
+            BiasFreeMLP([31, 64, 64, 3], float32_kernel=kernel)
+        with pytest.raises(RuntimeError, match="not built here"):
+            fused.extension().mlp_forward_f32(torch.zeros(3, 4), [torch.zeros(4, 4)], kernel)
         return
     field = ObjectField(torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]), HashGridConfig(levels=2, log2_table_size=8), kernels="fused")
-    assert field.density_net.fused_kernel(torch.zeros(1, 4)) == ("amx" if amx_mlp_here() else "avx512")
+    assert field.density_net.fused_kernel(torch.zeros(1, 4)) == ("amx" if amx_mlp_here() else float32_kernels_here()[0])
     ext = fused.extension()
     torch.manual_seed(0)
-    _assert_matches_float64_autograd(BiasFreeMLP([31, 64, 64, 3], float32_kernel="avx512"), 1e-5)
-    for widths, rows in [([5, 16, 7], 65), ([32, 64, 16], 1), ([17, 33, 64, 1], 300), ([64, 64], 128)]:
+    _assert_matches_float64_autograd(BiasFreeMLP([31, 64, 64, 3], float32_kernel=kernel), 1e-5)
+    for widths, rows in [([5, 16, 7], 65), ([32, 64, 16], 1), ([17, 33, 64, 1], 300), ([64, 64], 128), ([31, 48, 3], 77)]:
         weights = [torch.randn(o, i) / i ** 0.5 for i, o in zip(widths[:-1], widths[1:])]
         x, upstream = torch.randn(rows, widths[0]), torch.randn(rows, widths[-1])
         leaf = x.double().requires_grad_(True)
@@ -548,20 +562,24 @@ def test_the_float32_mlp_kernel_against_float64():
             h = torch.relu(h @ w.T)
         out = h @ exact[-1].T
         out.backward(upstream.double())
-        grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, upstream, True)
-        without_x = ext.mlp_backward_f32(x, weights, upstream, False)
+        grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, upstream, True, kernel)
+        without_x = ext.mlp_backward_f32(x, weights, upstream, False, kernel)
         assert without_x[0] is None and all(torch.equal(a, b) for a, b in zip(without_x[1:], grad_weights))
-        for g, e in zip([ext.mlp_forward_f32(x, weights), grad_x, *grad_weights], [out.detach(), leaf.grad] + [w.grad for w in exact]):
+        got = [ext.mlp_forward_f32(x, weights, kernel), grad_x, *grad_weights]
+        for g, e in zip(got, [out.detach(), leaf.grad] + [w.grad for w in exact]):
             assert g.dtype == torch.float32 and g.shape == e.shape
             assert float((g.double() - e).norm() / e.norm()) <= 1e-5, (widths, rows)
+        for other in float32_kernels_here():  # the same sums in the same order: the same bits
+            again = [ext.mlp_forward_f32(x, weights, other), *ext.mlp_backward_f32(x, weights, upstream, True, other)]
+            assert all(torch.equal(a, b) for a, b in zip(again, got)), (kernel, other, widths, rows)
     x = torch.randn(200, 32)
     x[130, 5] = float("nan")
-    out = ext.mlp_forward_f32(x, [torch.randn(64, 32) / 6, torch.randn(16, 64) / 8])
+    out = ext.mlp_forward_f32(x, [torch.randn(64, 32) / 6, torch.randn(16, 64) / 8], kernel)
     assert out[130].isnan().all() and not out[torch.arange(200) != 130].isnan().any()
     with pytest.raises(RuntimeError, match="widths must be 1 to 64"):
-        ext.mlp_forward_f32(torch.zeros(3, 65), [torch.zeros(4, 65)])
+        ext.mlp_forward_f32(torch.zeros(3, 65), [torch.zeros(4, 65)], kernel)
     with pytest.raises(RuntimeError, match="takes 5 inputs"):
-        ext.mlp_forward_f32(torch.zeros(3, 4), [torch.zeros(4, 5)])
+        ext.mlp_forward_f32(torch.zeros(3, 4), [torch.zeros(4, 5)], kernel)
 
 
 def test_the_amx_mlp_on_odd_shapes_and_row_counts():
@@ -663,7 +681,7 @@ def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
     torch.manual_seed(0)
     config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
     field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, kernels="fused")
-    if not field.rounds_here(torch.zeros(1)):  # no fused MLP here (neither AMX nor AVX-512): the one pass is the only path
+    if not field.rounds_here(torch.zeros(1)):  # no fused MLP here (neither AMX nor AVX-512 nor AVX2): the one pass is the only path
         assert field.density_net.fused_kernel(torch.zeros(1)) is None
         return
     with torch.no_grad():

@@ -1,6 +1,6 @@
 """The MLPs' paths against each other (docs/performance.md): in bfloat16 the fused AMX kernel
-(``csrc/mlp.cpp``) and one oneDNN product a layer; in float32 the fused AVX-512 kernel
-(``csrc/mlp_f32.cpp``) and plain PyTorch.
+(``csrc/mlp.cpp``) and one oneDNN product a layer; in float32 the fused AVX-512 and AVX2
+kernels (``csrc/mlp_f32.cpp``) and plain PyTorch.
 
 ``python tools/mlp_paths.py kernels``: forward, and forward plus backward, of the field's two
 MLPs (density 32-64-16, colour 31-64-64-3) at 18.7 k, 70 k and 200 k rows (a late, a middle and
@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from encoding_paths import median_ms  # tools/ is on the path when this runs as a script
-from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here, avx512_mlp_here
+from objnerf.train.mlp import BiasFreeMLP, amx_mlp_here, float32_kernels_here
 
 SHAPES = {"density": [32, 64, 16], "colour": [31, 64, 64, 3]}
 
@@ -35,8 +35,8 @@ def paths_here() -> dict[str, dict]:
     if amx_mlp_here():
         paths["amx"] = {"compute_dtype": torch.bfloat16, "bfloat16_kernel": "amx"}
         paths["onednn"] = {"compute_dtype": torch.bfloat16, "bfloat16_kernel": "onednn"}
-    if avx512_mlp_here():
-        paths["avx512"] = {"compute_dtype": torch.float32, "float32_kernel": "avx512"}
+    for kernel in float32_kernels_here():
+        paths[kernel] = {"compute_dtype": torch.float32, "float32_kernel": kernel}
     paths["float32"] = {"compute_dtype": torch.float32}
     return paths
 
@@ -75,9 +75,10 @@ def train(data: str, obj: str, steps: int, eval_steps: set[int]) -> None:
     setup = prepare(cfg)
     paths = paths_here()
     # the default and the path it replaced: bfloat16 where the CPU has AMX, else float32
-    pair = ["amx", "onednn"] if "amx" in paths else ["avx512", "float32"]
+    fused_float32 = float32_kernels_here()
+    pair = ["amx", "onednn"] if "amx" in paths else [fused_float32[0] if fused_float32 else "none", "float32"]
     if pair[0] not in paths:
-        sys.exit("neither the AMX nor the AVX-512 MLP kernel is built here: nothing to compare")
+        sys.exit("no fused MLP kernel (AMX, AVX-512, AVX2) is built here: nothing to compare")
     runs = {}
     for label in pair:
         trainer = Trainer(cfg, setup, torch.device("cpu"))

@@ -21,7 +21,7 @@ from torch import nn
 from objnerf.errors import ConfigError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.fused import Precomputed
-from objnerf.train.mlp import BiasFreeMLP, MLPActivations, as_rows, avx512_mlp_here, fast_bfloat16_here
+from objnerf.train.mlp import BiasFreeMLP, MLPActivations, as_rows, best_float32_kernel, fast_bfloat16_here
 
 
 class TruncExp(torch.autograd.Function):
@@ -95,16 +95,16 @@ class ObjectField(nn.Module):
         # no biases, as in tiny-cuda-nn's fully fused MLP (also 20 % faster here: addmm copies the
         # bias into every output row before the product); bfloat16 products where AMX makes
         # them several times faster, with the fused kernels (the reference stays float32); without
-        # AMX, float32 through the fused AVX-512 kernel where it is built
+        # AMX, float32 through the fastest fused float32 kernel built (AVX-512, else AVX2)
         mlp_dtype = torch.bfloat16 if self.fused and fast_bfloat16_here() else torch.float32
-        float32_kernel = "avx512" if self.fused and avx512_mlp_here() else "plain"
+        float32_kernel = best_float32_kernel() if self.fused else "plain"
         self.density_net = BiasFreeMLP([self.encoding.output_dim, hidden, 16], mlp_dtype, float32_kernel=float32_kernel)
         self.colour_net = BiasFreeMLP([15 + 16, hidden, hidden, 3], mlp_dtype, float32_kernel=float32_kernel)
 
     def use_kernels(self, fused: bool, mlp_dtype: torch.dtype | None = None) -> None:
         """Switch a field built with the fused kernels between them (``fused``; MLPs in
-        ``mlp_dtype``, default the fastest here; float32 ones through the fused AVX-512 kernel
-        where it is built) and the plain float32 reference, keeping its
+        ``mlp_dtype``, default the fastest here; float32 ones through the fastest fused float32
+        kernel built) and the plain float32 reference, keeping its
         parameters: the bench times both on one trained field."""
         if fused and not hasattr(self.encoding, "enabled"):
             raise ValueError("this field was built without the fused kernels")
@@ -115,12 +115,12 @@ class ObjectField(nn.Module):
             mlp_dtype = torch.bfloat16 if fused and fast_bfloat16_here() else torch.float32
         for network in (self.density_net, self.colour_net):
             network.compute_dtype = mlp_dtype if fused else torch.float32
-            network.float32_kernel = "avx512" if fused and avx512_mlp_here() else "plain"
+            network.float32_kernel = best_float32_kernel() if fused else "plain"
 
     def rounds_here(self, x: torch.Tensor) -> bool:
         """Whether early termination can evaluate in rounds inside one C++ call
-        (``render.terminate_early_in_rounds``): the fused encoding and a fused density MLP (AMX
-        or AVX-512), for CPU tensors."""
+        (``render.terminate_early_in_rounds``): the fused encoding and a fused density MLP (AMX,
+        AVX-512 or AVX2), for CPU tensors."""
         return (self.fused and getattr(self.encoding, "enabled", False) and self.encoding.tables.dtype == torch.float32
                 and self.density_net.fused_kernel(x) is not None)
 

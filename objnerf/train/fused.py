@@ -1,6 +1,6 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
 (``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them)
-or in float32 with AVX-512 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
+or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
 termination's density pass in rounds (``csrc/termination.cpp``) and the surface metrics'
 point-to-mesh distance (``csrc/distance.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
 (``make`` builds them at install time; a missing build is compiled on first use, about a

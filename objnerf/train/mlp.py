@@ -22,9 +22,11 @@ float32. Two bfloat16 paths:
 - ``onednn``: one oneDNN product per layer, the hidden layers kept for the backward; the output
   and the gradients are rounded to bfloat16 as well (its products write bfloat16).
 
-In float32, on CPUs without AMX, ``float32_kernel="avx512"`` runs ``csrc/mlp_f32.cpp``: the same
-block-at-a-time design with AVX-512 products, nothing rounded beyond float32 (the sums run in
-another order than torch's, so the last bits differ from the plain path's).
+In float32, on CPUs without AMX, ``float32_kernel="avx512"`` or ``"avx2"`` runs
+``csrc/mlp_f32.cpp``: the same block-at-a-time design with AVX-512 or AVX2 products (the same
+sums in the same order, so the same bits; the tests check it where both build), nothing rounded
+beyond float32 (the sums run in another order than torch's, so the
+last bits differ from the plain path's).
 
 >>> torch.manual_seed(0) and None
 >>> mlp = BiasFreeMLP([4, 8, 2], compute_dtype=torch.float64)
@@ -43,7 +45,8 @@ import torch
 from torch import nn
 
 BFLOAT16_KERNELS = ("amx", "onednn")
-FLOAT32_KERNELS = ("plain", "avx512")
+FUSED_FLOAT32_KERNELS = ("avx512", "avx2")  # fastest first
+FLOAT32_KERNELS = ("plain", *FUSED_FLOAT32_KERNELS)
 
 
 def fast_bfloat16_here() -> bool:
@@ -62,17 +65,31 @@ def amx_mlp_here() -> bool:
 
 
 @functools.cache
-def avx512_mlp_here() -> bool:
-    """Whether the fused float32 MLP kernel (``csrc/mlp_f32.cpp``, AVX-512) is built here."""
+def float32_kernels_here() -> tuple[str, ...]:
+    """The fused float32 MLP kernels (``csrc/mlp_f32.cpp``) built here, fastest first: ``avx512``
+    on CPUs with AVX-512, ``avx2`` on those with AVX2 and FMA (every x86-64 CPU since 2013)."""
     from objnerf.train import fused
 
-    return fused.available() and bool(fused.extension().mlp_f32_vectorised())
+    return tuple(fused.extension().mlp_f32_kernels()) if fused.available() else ()
+
+
+def best_float32_kernel() -> str:
+    """The fastest float32 MLP kernel here: a fused one where built, else ``plain``."""
+    built = float32_kernels_here()
+    return built[0] if built else "plain"
+
+
+@functools.cache
+def onednn_bfloat16_here() -> bool:
+    """Whether oneDNN computes bfloat16 products on this CPU (it needs AVX-512; on an AVX2-only
+    CPU such as AMD Zen 3 it cannot build the primitive, and torch's own product runs instead)."""
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``relu(x W^T)``; on the CPU in one oneDNN call, the ReLU applied to each output block
     while it is in cache (a separate ReLU pass over bfloat16 costs as much as the product)."""
-    if x.device.type == "cpu" and x.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
+    if x.device.type == "cpu" and x.dtype == torch.bfloat16 and onednn_bfloat16_here():
         return torch.ops.mkldnn._linear_pointwise(x, weight, None, "relu", [], "")
     return torch.relu_(x @ weight.T)
 
@@ -161,18 +178,18 @@ def _side_by_side(inputs: list[torch.Tensor]) -> torch.Tensor:
 
 
 def fused_forward(kernel: str, inputs: list[torch.Tensor], weights: list[torch.Tensor]) -> MLPActivations:
-    """The forward pass through a fused kernel (``amx``: bfloat16 on AMX tiles, ``avx512``:
-    float32): only the output is kept (its backward computes the hidden layers again)."""
+    """The forward pass through a fused kernel (``amx``: bfloat16 on AMX tiles, ``avx512`` or
+    ``avx2``: float32): only the output is kept (its backward computes the hidden layers again)."""
     from objnerf.train import fused
 
     ext = fused.extension()
     if kernel == "amx":
         return MLPActivations([], ext.mlp_forward(_side_by_side(inputs), [w.to(torch.bfloat16) for w in weights]))
-    return MLPActivations([], ext.mlp_forward_f32(_side_by_side(inputs), [w.float().contiguous() for w in weights]))
+    return MLPActivations([], ext.mlp_forward_f32(_side_by_side(inputs), [w.float().contiguous() for w in weights], kernel))
 
 
 class _FusedMLPFunction(torch.autograd.Function):
-    """Inputs: the kernel (``amx`` or ``avx512``), ``reuse`` (this very forward, made earlier
+    """Inputs: the kernel (``amx``, ``avx512`` or ``avx2``), ``reuse`` (this very forward, made earlier
     without grad), the number of input blocks, the blocks, the weights (float32 masters; the AMX
     kernel takes them in bfloat16)."""
 
@@ -188,7 +205,7 @@ class _FusedMLPFunction(torch.autograd.Function):
             out = reuse.output if reuse is not None else ext.mlp_forward(x, weights)
         else:
             weights = [w.float().contiguous() for w in tensors[n_inputs:]]
-            out = reuse.output if reuse is not None else ext.mlp_forward_f32(x, weights)
+            out = reuse.output if reuse is not None else ext.mlp_forward_f32(x, weights, kernel)
         ctx.save_for_backward(x, *weights)
         ctx.kernel = kernel
         ctx.input_blocks = [(t.shape[1], t.dtype) for t in inputs]
@@ -201,8 +218,11 @@ class _FusedMLPFunction(torch.autograd.Function):
         ext = fused.extension()
         x, *weights = ctx.saved_tensors
         input_needs_grad = ctx.needs_input_grad[3:3 + len(ctx.input_blocks)]
-        backward = ext.mlp_backward if ctx.kernel == "amx" else ext.mlp_backward_f32
-        grad_x, *grad_weights = backward(x, weights, grad_out.float().contiguous(), any(input_needs_grad))
+        want_input_grad = any(input_needs_grad)
+        if ctx.kernel == "amx":
+            grad_x, *grad_weights = ext.mlp_backward(x, weights, grad_out.float().contiguous(), want_input_grad)
+        else:
+            grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, grad_out.float().contiguous(), want_input_grad, ctx.kernel)
         grad_inputs, column = [], 0
         for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
             grad_inputs.append(grad_x[:, column:column + width].to(dtype) if needed else None)
@@ -249,7 +269,7 @@ class BiasFreeMLP(nn.Sequential):
     blocks it is given side by side (``mlp(a, b)`` is ``mlp(torch.cat([a, b], 1))``).
 
     ``compute_dtype``: float32 runs the plain ``nn.Sequential`` (the reference), or with
-    ``float32_kernel="avx512"`` the fused float32 kernel for CPU inputs; another dtype (bfloat16
+    ``float32_kernel="avx512"`` or ``"avx2"`` that fused float32 kernel for CPU inputs; another dtype (bfloat16
     on AMX CPUs) runs, for CPU inputs, the fused AMX kernel when it is bfloat16 and
     ``bfloat16_kernel`` is ``amx`` (the default where the kernel is built), else
     :class:`_BiasFreeMLPFunction` in that dtype (the blocks copied once, straight into its padded
@@ -283,16 +303,17 @@ class BiasFreeMLP(nn.Sequential):
     def float32_kernel(self, kernel: str) -> None:
         if kernel not in FLOAT32_KERNELS:
             raise ValueError(f"unknown float32 kernel {kernel!r}; allowed: {', '.join(FLOAT32_KERNELS)}")
-        if kernel == "avx512" and not avx512_mlp_here():
-            raise ValueError("the fused float32 MLP is not built here (it needs AVX-512)")
+        if kernel != "plain" and kernel not in float32_kernels_here():
+            needs = {"avx512": "AVX-512", "avx2": "AVX2 and FMA"}[kernel]
+            raise ValueError(f"the fused float32 MLP kernel {kernel!r} is not built here (it needs {needs})")
         self._float32_kernel = kernel
 
     def fused_kernel(self, x: torch.Tensor) -> str | None:
-        """The fused kernel that runs for input ``x`` (``amx``, ``avx512``), or None."""
+        """The fused kernel that runs for input ``x`` (``amx``, ``avx512``, ``avx2``), or None."""
         if x.device.type != "cpu":
             return None
         if self.compute_dtype == torch.float32:
-            return "avx512" if self.float32_kernel == "avx512" and x.dtype == torch.float32 else None
+            return self.float32_kernel if self.float32_kernel != "plain" and x.dtype == torch.float32 else None
         return "amx" if self.compute_dtype == torch.bfloat16 and self.bfloat16_kernel == "amx" else None
 
     def mixed_precision(self, x: torch.Tensor) -> bool:

@@ -249,11 +249,13 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
     n_rays = samples.n_rays
     counts = torch.bincount(samples.ray_indices, minlength=n_rays)
     encoding = field.encoding
-    dtype = torch.bfloat16 if field.density_net.on_amx(samples.deltas) else torch.float32  # the kernel's own
+    kernel = field.density_net.fused_kernel(samples.deltas)
+    dtype = torch.bfloat16 if kernel == "amx" else torch.float32  # the kernel's own
     weights = [w.detach().to(dtype).contiguous() for w in field.density_net.weights()]
     features, outputs, evaluated = fused.extension().density_in_rounds(
         field.normalise(samples.positions(origins, directions)), samples.deltas, counts, encoding.tables.detach(),
-        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND)
+        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND,
+        kernel if kernel != "amx" else "")
     if int(evaluated.sum()) == len(samples.ray_indices):  # early in training every sample is evaluated
         rows, seen, seen_outputs = None, samples, outputs
     else:

@@ -16,6 +16,7 @@
 // - Corners are prefetched a few points ahead (for_each_cell).
 // - With AVX-512 and F = 2, sixteen points at a time in vector lanes (locate16): the forward
 //   took half the time (docs/performance.md, seventh round); bit for bit the scalar loops' results.
+//   With AVX2 only (AMD Zen), eight at a time (locate8), also bit for bit.
 // - Indices are computed in 32 bits: T is a power of two no larger than 2^24, and the low 32
 //   bits of a product depend only on the low 32 bits of its factors, so (h mod T) is exact.
 #include <torch/extension.h>
@@ -23,8 +24,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <string>
 #include <vector>
-#ifdef __AVX512F__
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
@@ -359,6 +361,215 @@ void backward_level_f2_avx512(const float* x, const float* upstream, float* leve
                    static_cast<float>(level.resolution), 2);
   }
 }
+#elif defined(__AVX2__)
+#define OBJNERF_AVX2_HASHGRID 1
+// The AVX-512 paths above for CPUs with AVX2 only (AMD Zen, older Intel): eight points at a time
+// in 256-bit lanes, the same arithmetic in the same order (no fused multiply-adds), so the
+// results are again the scalar loops' to the bit. AVX2 has gathers but no scatters: a point's
+// two features go out as one 8-byte store each.
+struct Lanes8 {
+  __m256i index[8];
+  __m256 weight[8];
+  __m256 frac[3], rest[3];  // per axis: the point's place in its cell, and 1 minus it
+};
+
+inline void locate8(const float* xs, const float* ys, const float* zs, const Level& level, uint32_t table_mask, Lanes8& out) {
+  const __m256 resolution = _mm256_set1_ps(static_cast<float>(level.resolution));
+  const __m256 top = _mm256_set1_ps(static_cast<float>(level.resolution - 1));
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  __m256i base[3];
+  const float* axes[3] = {xs, ys, zs};
+  for (int a = 0; a < 3; ++a) {
+    const __m256 scaled = _mm256_mul_ps(_mm256_loadu_ps(axes[a]), resolution);
+    const __m256 floored = _mm256_round_ps(scaled, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    // operand order as std::min(std::max(v, 0), top): max_ps(a, b) is a > b ? a : b
+    const __m256 lower = _mm256_min_ps(top, _mm256_max_ps(zero, floored));
+    base[a] = _mm256_cvttps_epi32(lower);
+    out.frac[a] = _mm256_sub_ps(scaled, lower);
+    out.rest[a] = _mm256_sub_ps(one, out.frac[a]);
+  }
+  const __m256i unit = _mm256_set1_epi32(1);
+  const __m256i side = _mm256_set1_epi32(static_cast<int>(level.resolution + 1));
+  const __m256i prime_y = _mm256_set1_epi32(static_cast<int>(PRIME_Y)), prime_z = _mm256_set1_epi32(static_cast<int>(PRIME_Z));
+  const __m256i mask = _mm256_set1_epi32(static_cast<int>(table_mask));
+  for (int c = 0; c < 8; ++c) {
+    const __m256i i = (c & 1) ? _mm256_add_epi32(base[0], unit) : base[0];
+    const __m256i j = ((c >> 1) & 1) ? _mm256_add_epi32(base[1], unit) : base[1];
+    const __m256i k = ((c >> 2) & 1) ? _mm256_add_epi32(base[2], unit) : base[2];
+    out.index[c] = level.dense
+        ? _mm256_add_epi32(i, _mm256_mullo_epi32(side, _mm256_add_epi32(j, _mm256_mullo_epi32(side, k))))
+        : _mm256_and_si256(_mm256_xor_si256(_mm256_xor_si256(i, _mm256_mullo_epi32(j, prime_y)), _mm256_mullo_epi32(k, prime_z)), mask);
+    const __m256 wx = (c & 1) ? out.frac[0] : out.rest[0];
+    const __m256 wy = ((c >> 1) & 1) ? out.frac[1] : out.rest[1];
+    const __m256 wz = ((c >> 2) & 1) ? out.frac[2] : out.rest[2];
+    out.weight[c] = _mm256_mul_ps(_mm256_mul_ps(wx, wy), wz);
+  }
+}
+
+// The entries (two floats each) of corner `index` for eight points: points 0-3 in `low`, 4-7 in
+// `high`, each point's pair side by side
+inline void gather_pairs(const double* entries, __m256i index, __m256& low, __m256& high) {
+  low = _mm256_castpd_ps(_mm256_i32gather_pd(entries, _mm256_castsi256_si128(index), 8));
+  high = _mm256_castpd_ps(_mm256_i32gather_pd(entries, _mm256_extracti128_si256(index, 1), 8));
+}
+
+// pairs (p0 f0, p0 f1, ..., p3 f1) and (p4 f0, ..., p7 f1) -> (p0 f0 .. p7 f0) and (p0 f1 .. p7 f1)
+inline void split_pairs(__m256 low, __m256 high, __m256& first, __m256& second) {
+  // shuffle_ps works within 128-bit halves: (p0 p1 p4 p5 | p2 p3 p6 p7), then the halves' 64-bit parts reordered
+  const __m256 evens = _mm256_shuffle_ps(low, high, _MM_SHUFFLE(2, 0, 2, 0));
+  const __m256 odds = _mm256_shuffle_ps(low, high, _MM_SHUFFLE(3, 1, 3, 1));
+  first = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(evens), _MM_SHUFFLE(3, 1, 2, 0)));
+  second = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(odds), _MM_SHUFFLE(3, 1, 2, 0)));
+}
+
+void forward_level_f2_avx2(const float* xs, const float* ys, const float* zs, const float* x_rows, int64_t count,
+                           const Level& level, uint32_t mask, const float* level_table, float* out, int64_t width) {
+  const __m256i low_pairs = _mm256_set_epi32(3, 3, 2, 2, 1, 1, 0, 0);  // lane q of a half takes weight q / 2
+  const __m256i high_pairs = _mm256_set_epi32(7, 7, 6, 6, 5, 5, 4, 4);
+  const double* entries = reinterpret_cast<const double*>(level_table);
+  // block b + AHEAD_BLOCKS is located while block b is blended, and its corners prefetched: the
+  // gathers alone wait for every line (no faster than the scalar loop's prefetching on 2^19 tables)
+  constexpr int AHEAD_BLOCKS = 2;
+  Lanes8 ring[AHEAD_BLOCKS + 1];
+  alignas(32) uint32_t index[8];
+  const int64_t blocks = count / 8;
+  auto locate_block = [&](int64_t b) {
+    Lanes8& lanes = ring[b % (AHEAD_BLOCKS + 1)];
+    locate8(xs + 8 * b, ys + 8 * b, zs + 8 * b, level, mask, lanes);
+    for (int c = 0; c < 8; c += 2) {  // corners c and c + 1 mostly share a line
+      _mm256_store_si256(reinterpret_cast<__m256i*>(index), lanes.index[c]);
+      for (int q = 0; q < 8; ++q) __builtin_prefetch(entries + index[q]);
+    }
+  };
+  for (int64_t b = 0; b < std::min<int64_t>(AHEAD_BLOCKS, blocks); ++b) locate_block(b);
+  int64_t p = 0;
+  for (int64_t b = 0; b < blocks; ++b, p += 8) {
+    if (b + AHEAD_BLOCKS < blocks) locate_block(b + AHEAD_BLOCKS);
+    const Lanes8& lanes = ring[b % (AHEAD_BLOCKS + 1)];
+    __m256 low = _mm256_setzero_ps(), high = _mm256_setzero_ps();
+    for (int c = 0; c < 8; ++c) {
+      __m256 g_low, g_high;
+      gather_pairs(entries, lanes.index[c], g_low, g_high);
+      low = _mm256_add_ps(low, _mm256_mul_ps(_mm256_permutevar8x32_ps(lanes.weight[c], low_pairs), g_low));
+      high = _mm256_add_ps(high, _mm256_mul_ps(_mm256_permutevar8x32_ps(lanes.weight[c], high_pairs), g_high));
+    }
+    double* target = reinterpret_cast<double*>(out + p * width);
+    const int64_t row = width / 2;  // in doubles
+    const __m128d parts[4] = {_mm256_castpd256_pd128(_mm256_castps_pd(low)), _mm256_extractf128_pd(_mm256_castps_pd(low), 1),
+                              _mm256_castpd256_pd128(_mm256_castps_pd(high)), _mm256_extractf128_pd(_mm256_castps_pd(high), 1)};
+    for (int h = 0; h < 4; ++h) {
+      _mm_storel_pd(target + (2 * h) * row, parts[h]);
+      _mm_storeh_pd(target + (2 * h + 1) * row, parts[h]);
+    }
+  }
+  for (; p < count; ++p) {
+    Cell cell;
+    locate(x_rows + 3 * p, level, mask, cell);
+    forward_point(cell, level_table, out + p * width, 2);
+  }
+}
+
+void forward_f2_avx2(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
+                     int64_t table_size) {
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const int64_t width = n_levels * 2;
+  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
+#pragma omp parallel
+  {
+    std::vector<float> soa(3 * CHUNK);
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
+      const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
+      float *xs = soa.data(), *ys = xs + CHUNK, *zs = ys + CHUNK;
+      for (int64_t p = 0; p < count; ++p) {
+        xs[p] = x[3 * (first + p)];
+        ys[p] = x[3 * (first + p) + 1];
+        zs[p] = x[3 * (first + p) + 2];
+      }
+      for (int64_t l = 0; l < n_levels; ++l) {
+        forward_level_f2_avx2(xs, ys, zs, x + 3 * first, count, levels[l], mask, table + l * table_size * 2,
+                              y + first * width + l * 2, width);
+      }
+    }
+  }
+}
+
+// point_gradients16 for eight points
+void point_gradients8(const Lanes8& lanes, __m256 g0, __m256 g1, const float* level_table, uint32_t resolution, float* gp) {
+  const double* values = reinterpret_cast<const double*>(level_table);
+  const __m256 zero = _mm256_setzero_ps(), plus = _mm256_set1_ps(1.0f), minus = _mm256_set1_ps(-1.0f);
+  __m256 total[3] = {zero, zero, zero};
+  for (int c = 0; c < 8; ++c) {
+    __m256 low, high, e0, e1;
+    gather_pairs(values, lanes.index[c], low, high);
+    split_pairs(low, high, e0, e1);
+    const __m256 dot = _mm256_add_ps(_mm256_add_ps(zero, _mm256_mul_ps(e0, g0)), _mm256_mul_ps(e1, g1));
+    for (int a = 0; a < 3; ++a) {
+      __m256 partial = ((c >> a) & 1) ? plus : minus;
+      for (int b = 0; b < 3; ++b) {
+        if (b != a) partial = _mm256_mul_ps(partial, ((c >> b) & 1) ? lanes.frac[b] : lanes.rest[b]);
+      }
+      total[a] = _mm256_add_ps(total[a], _mm256_mul_ps(partial, dot));
+    }
+  }
+  const __m256 n = _mm256_set1_ps(static_cast<float>(resolution));
+  alignas(32) float rows[3][8];
+  for (int a = 0; a < 3; ++a) _mm256_store_ps(rows[a], _mm256_mul_ps(total[a], n));
+  for (int q = 0; q < 8; ++q)
+    for (int a = 0; a < 3; ++a) gp[3 * q + a] = rows[a][q];
+}
+
+// backward_level_f2_avx512 for eight points a block
+void backward_level_f2_avx2(const float* x, const float* upstream, float* level_grad, const float* level_table, float* gp,
+                            int64_t n, const Level& level, uint32_t mask) {
+  const double* entries = reinterpret_cast<const double*>(level_grad);
+  const double* values = reinterpret_cast<const double*>(level_table);
+  const int64_t blocks = n / 8;
+  // block b + 1 is located while block b is added, and its entries prefetched: the adds are
+  // read-modify-writes of lines that are mostly not in cache
+  alignas(32) float coords[3][8];
+  alignas(32) uint32_t index[2][8][8];
+  Lanes8 lanes[2];
+  auto locate_block = [&](int64_t b, int slot) {
+    for (int q = 0; q < 8; ++q)
+      for (int a = 0; a < 3; ++a) coords[a][q] = x[3 * (8 * b + q) + a];
+    locate8(coords[0], coords[1], coords[2], level, mask, lanes[slot]);
+    for (int c = 0; c < 8; ++c) _mm256_store_si256(reinterpret_cast<__m256i*>(index[slot][c]), lanes[slot].index[c]);
+    for (int c = 0; c < 8; c += 2)  // corners c and c + 1 mostly share a line
+      for (int q = 0; q < 8; ++q) __builtin_prefetch(entries + index[slot][c][q], 1);
+    if (gp != nullptr)  // the points' gradients read the table's entries too
+      for (int c = 0; c < 8; c += 2)
+        for (int q = 0; q < 8; ++q) __builtin_prefetch(values + index[slot][c][q]);
+  };
+  if (blocks > 0) locate_block(0, 0);
+  alignas(32) float product[8][2][8];
+  for (int64_t b = 0; b < blocks; ++b) {
+    const int slot = static_cast<int>(b & 1);
+    if (b + 1 < blocks) locate_block(b + 1, slot ^ 1);
+    const float* g = upstream + 16 * b;
+    __m256 g0, g1;
+    split_pairs(_mm256_loadu_ps(g), _mm256_loadu_ps(g + 8), g0, g1);
+    for (int c = 0; c < 8; ++c) {
+      _mm256_store_ps(product[c][0], _mm256_mul_ps(lanes[slot].weight[c], g0));
+      _mm256_store_ps(product[c][1], _mm256_mul_ps(lanes[slot].weight[c], g1));
+    }
+    for (int q = 0; q < 8; ++q) {
+      for (int c = 0; c < 8; ++c) {
+        float* entry = level_grad + static_cast<int64_t>(index[slot][c][q]) * 2;
+        entry[0] += product[c][0][q];
+        entry[1] += product[c][1][q];
+      }
+    }
+    if (gp != nullptr) point_gradients8(lanes[slot], g0, g1, level_table, level.resolution, gp + 3 * 8 * b);
+  }
+  for (int64_t p = 8 * blocks; p < n; ++p) {
+    Cell cell;
+    locate(x + 3 * p, level, mask, cell);
+    backward_point(cell, upstream + 2 * p, level_grad, level_table, gp != nullptr ? gp + 3 * p : nullptr,
+                   static_cast<float>(level.resolution), 2);
+  }
+}
 #endif
 
 // g_level_major: the upstream gradient as L x N x F.
@@ -378,6 +589,11 @@ void backward_impl(const float* x, const float* g_level_major, const float* tabl
 #ifdef __AVX512F__
     if (vectorised && F == 2) {
       backward_level_f2_avx512(x, upstream_level, level_grad, level_table, gp, n, levels[l], mask);
+      continue;
+    }
+#elif defined(OBJNERF_AVX2_HASHGRID)
+    if (vectorised && F == 2) {
+      backward_level_f2_avx2(x, upstream_level, level_grad, level_table, gp, n, levels[l], mask);
       continue;
     }
 #endif
@@ -402,17 +618,20 @@ void rows_to_level_major(const float* rows, float* level_major, int64_t n, int64
 
 }  // namespace
 
-// Whether this build holds the AVX-512 paths (compiled with -march=native on a CPU that has it).
-bool hashgrid_vectorised() {
+// The vector paths this build holds (compiled with -march=native): "avx512" on a CPU with
+// AVX-512, else "avx2" on one with AVX2, else "" (the scalar loops only).
+std::string hashgrid_vector_isa() {
 #ifdef __AVX512F__
-  return true;
+  return "avx512";
+#elif defined(OBJNERF_AVX2_HASHGRID)
+  return "avx2";
 #else
-  return false;
+  return "";
 #endif
 }
 
-// vectorised: the AVX-512 path where it applies (F = 2, compiled for AVX-512); false: the scalar
-// loop (the tests compare the two, bit for bit).
+// vectorised: the vector path where it applies (F = 2, compiled for AVX-512 or AVX2); false: the
+// scalar loop (the tests compare the two, bit for bit).
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
                                std::vector<bool> dense, bool vectorised) {
   check_inputs(points, tables, resolutions.size());
@@ -423,6 +642,11 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
 #ifdef __AVX512F__
   if (vectorised && f == 2) {
     forward_f2_avx512(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size);
+    return rows;
+  }
+#elif defined(OBJNERF_AVX2_HASHGRID)
+  if (vectorised && f == 2) {
+    forward_f2_avx2(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size);
     return rows;
   }
 #endif

@@ -1,4 +1,4 @@
-// What the two fused MLP kernels share (csrc/mlp.cpp on AMX tiles, csrc/mlp_f32.cpp in AVX-512):
+// What the fused MLP kernels share (csrc/mlp.cpp on AMX tiles, csrc/mlp_f32.cpp in AVX-512 or AVX2):
 // cache-line-aligned buffers and the check of an MLP's shapes.
 #pragma once
 #include <torch/extension.h>

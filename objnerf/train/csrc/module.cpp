@@ -1,10 +1,11 @@
 // The Python module of the fused CPU kernels (objnerf/train/fused.py builds it).
 #include <torch/extension.h>
+#include <string>
 #include <vector>
 
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
                                std::vector<bool> dense, bool vectorised);
-bool hashgrid_vectorised();
+std::string hashgrid_vector_isa();
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              bool want_point_grad, bool vectorised);
@@ -16,22 +17,23 @@ std::vector<bool> flush_subnormals_everywhere(bool on);
 bool mlp_amx();
 std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor deltas, torch::Tensor counts,
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round);
+                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round,
+                                             std::string float32_kernel);
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
 std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
                                         bool want_input_grad);
-bool mlp_f32_vectorised();
-torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights);
+std::vector<std::string> mlp_f32_kernels_built();
+torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
 std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
-                                            bool want_input_grad);
+                                            bool want_input_grad, std::string kernel);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
+  m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
         py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("vectorised") = true);
-  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 where it applies unless vectorised=False)",
+  m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
         py::arg("grad_out"), py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
         py::arg("want_point_grad"), py::arg("vectorised") = true);
-  m.def("vectorised", &hashgrid_vectorised, "whether the hash grid's AVX-512 paths were compiled in");
+  m.def("vector_isa", &hashgrid_vector_isa, "the hash grid's vector paths compiled in: 'avx512', 'avx2' or '' (none)");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
   m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
         "set (or clear) flush-to-zero and denormals-are-zero in every OpenMP thread; which threads had them");
@@ -40,14 +42,14 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("x"), py::arg("weights"));
   m.def("mlp_backward", &mlp_backward, "its backward: [input gradient or empty, weight gradients], float32",
         py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
-  m.def("mlp_f32_vectorised", &mlp_f32_vectorised, "whether the fused float32 MLP (AVX-512) was compiled in");
-  m.def("mlp_forward_f32", &mlp_forward_f32, "bias-free ReLU MLP forward in float32 with AVX-512, a block of rows at a time",
-        py::arg("x"), py::arg("weights"));
+  m.def("mlp_f32_kernels", &mlp_f32_kernels_built, "the fused float32 MLP kernels compiled in, fastest first ('avx512', 'avx2')");
+  m.def("mlp_forward_f32", &mlp_forward_f32, "bias-free ReLU MLP forward in float32 (AVX-512 or AVX2), a block of rows at a time",
+        py::arg("x"), py::arg("weights"), py::arg("kernel"));
   m.def("mlp_backward_f32", &mlp_backward_f32, "its backward: [input gradient or empty, weight gradients], float32",
-        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"));
+        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"), py::arg("kernel"));
   m.def("density_in_rounds", &density_in_rounds,
-        "early termination's density pass in rounds a ray (fused encoding, AMX or AVX-512 MLP): [features, outputs, evaluated]",
+        "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP): [features, outputs, evaluated]",
         py::arg("points"), py::arg("deltas"), py::arg("counts"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
-        py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"));
+        py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"), py::arg("float32_kernel"));
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }

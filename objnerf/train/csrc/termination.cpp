@@ -6,7 +6,7 @@
 // Round 1 and 2 take `first_round` samples of each live ray, then each round twice as many as the
 // one before. Each round's points go through the fused encoding and the density MLP as one batch
 // (the bookkeeping in Python cost as much as the rounds saved), the MLP the field uses (AMX tiles
-// in bfloat16, or AVX-512 in float32). Every evaluated row is what the
+// in bfloat16, or AVX-512 or AVX2 in float32). Every evaluated row is what the
 // one-pass would compute for it, bit for bit: both kernels compute each row alone.
 //
 // The caller applies the keep rule itself to what was evaluated; a ray stops here only once its
@@ -16,20 +16,23 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <string>
 #include <vector>
 
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
                                std::vector<bool> dense, bool vectorised);
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
-torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights);
+torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
 
 // points: S x 3 (the encoding's unit cube, packed by ray); deltas: S; counts: R (samples of each
-// ray, in order); weights: bfloat16 for the AMX MLP (csrc/mlp.cpp), float32 for the AVX-512 one
-// (csrc/mlp_f32.cpp). Returns [encoded features S x E, density MLP outputs S x O (rows not evaluated
-// are left unset), evaluated R (int64: each ray's evaluated samples, a prefix of its own)].
+// ray, in order); weights: bfloat16 for the AMX MLP (csrc/mlp.cpp), float32 for the fused float32
+// one (csrc/mlp_f32.cpp; float32_kernel names which: "avx512" or "avx2"; unused for bfloat16).
+// Returns [encoded features S x E, density MLP outputs S x O (rows not evaluated are left unset),
+// evaluated R (int64: each ray's evaluated samples, a prefix of its own)].
 std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor deltas, torch::Tensor counts,
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round) {
+                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round,
+                                             std::string float32_kernel) {
   TORCH_CHECK(points.dim() == 2 && points.size(1) == 3 && points.scalar_type() == torch::kFloat32, "points must be S x 3 float32");
   TORCH_CHECK(deltas.dim() == 1 && deltas.size(0) == points.size(0) && deltas.scalar_type() == torch::kFloat32, "deltas must be S float32");
   TORCH_CHECK(counts.dim() == 1 && counts.scalar_type() == torch::kInt64, "counts must be R int64");
@@ -73,7 +76,7 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor
       std::memcpy(b + 3 * offset[a], xyz + 3 * first, 3 * (offset[a + 1] - offset[a]) * sizeof(float));
     }
     auto encoded = hashgrid_forward(batch, tables, resolutions, dense, true);
-    auto out = amx ? mlp_forward(encoded, weights) : mlp_forward_f32(encoded, weights);
+    auto out = amx ? mlp_forward(encoded, weights) : mlp_forward_f32(encoded, weights, float32_kernel);
     const float* e = encoded.data_ptr<float>();
     const float* o = out.data_ptr<float>();
     // each ray's rows back in place, and its optical depth summed in sample order
