@@ -171,6 +171,34 @@ inline void backward_point(const Cell& cell, const float* upstream, float* level
   }
 }
 
+// The forward for F = 2 through a vector path's one-level function: threads split the points in
+// chunks as forward_impl does, and each chunk's coordinates are copied once into three arrays
+// (x, y, z) for the lanes to load
+template <typename LevelForward>
+void forward_f2_in_chunks(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
+                          int64_t table_size, LevelForward level_forward) {
+  const int64_t n_levels = static_cast<int64_t>(levels.size());
+  const int64_t width = n_levels * 2;
+  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
+  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
+#pragma omp parallel
+  {
+    std::vector<float> soa(3 * CHUNK);
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
+      const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
+      float *xs = soa.data(), *ys = xs + CHUNK, *zs = ys + CHUNK;
+      for (int64_t p = 0; p < count; ++p) {
+        xs[p] = x[3 * (first + p)];
+        ys[p] = x[3 * (first + p) + 1];
+        zs[p] = x[3 * (first + p) + 2];
+      }
+      for (int64_t l = 0; l < n_levels; ++l)
+        level_forward(xs, ys, zs, x + 3 * first, count, levels[l], mask, table + l * table_size * 2, y + first * width + l * 2, width);
+    }
+  }
+}
+
 #ifdef __AVX512F__
 // The forward for F = 2, sixteen points at a time in AVX-512 lanes: the scalar loop above spent
 // more than half its time computing cells, hashes and weights (with a table small enough for L1 a
@@ -247,32 +275,6 @@ void forward_level_f2_avx512(const float* xs, const float* ys, const float* zs, 
     Cell cell;
     locate(x_rows + 3 * p, level, mask, cell);
     forward_point(cell, level_table, out + p * width, 2);
-  }
-}
-
-void forward_f2_avx512(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
-                       int64_t table_size) {
-  const int64_t n_levels = static_cast<int64_t>(levels.size());
-  const int64_t width = n_levels * 2;
-  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
-  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
-#pragma omp parallel
-  {
-    std::vector<float> soa(3 * CHUNK);
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
-      const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
-      float *xs = soa.data(), *ys = xs + CHUNK, *zs = ys + CHUNK;
-      for (int64_t p = 0; p < count; ++p) {
-        xs[p] = x[3 * (first + p)];
-        ys[p] = x[3 * (first + p) + 1];
-        zs[p] = x[3 * (first + p) + 2];
-      }
-      for (int64_t l = 0; l < n_levels; ++l) {
-        forward_level_f2_avx512(xs, ys, zs, x + 3 * first, count, levels[l], mask, table + l * table_size * 2,
-                                y + first * width + l * 2, width);
-      }
-    }
   }
 }
 
@@ -469,32 +471,6 @@ void forward_level_f2_avx2(const float* xs, const float* ys, const float* zs, co
   }
 }
 
-void forward_f2_avx2(const float* x, const float* table, float* y, int64_t n, const std::vector<Level>& levels,
-                     int64_t table_size) {
-  const int64_t n_levels = static_cast<int64_t>(levels.size());
-  const int64_t width = n_levels * 2;
-  const uint32_t mask = static_cast<uint32_t>(table_size - 1);
-  const int64_t n_chunks = (n + CHUNK - 1) / CHUNK;
-#pragma omp parallel
-  {
-    std::vector<float> soa(3 * CHUNK);
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t chunk = 0; chunk < n_chunks; ++chunk) {
-      const int64_t first = chunk * CHUNK, count = std::min(CHUNK, n - first);
-      float *xs = soa.data(), *ys = xs + CHUNK, *zs = ys + CHUNK;
-      for (int64_t p = 0; p < count; ++p) {
-        xs[p] = x[3 * (first + p)];
-        ys[p] = x[3 * (first + p) + 1];
-        zs[p] = x[3 * (first + p) + 2];
-      }
-      for (int64_t l = 0; l < n_levels; ++l) {
-        forward_level_f2_avx2(xs, ys, zs, x + 3 * first, count, levels[l], mask, table + l * table_size * 2,
-                              y + first * width + l * 2, width);
-      }
-    }
-  }
-}
-
 // point_gradients16 for eight points
 void point_gradients8(const Lanes8& lanes, __m256 g0, __m256 g1, const float* level_table, uint32_t resolution, float* gp) {
   const double* values = reinterpret_cast<const double*>(level_table);
@@ -641,12 +617,14 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
   auto rows = torch::empty({n, n_levels * f}, points.options());
 #ifdef __AVX512F__
   if (vectorised && f == 2) {
-    forward_f2_avx512(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size);
+    forward_f2_in_chunks(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size,
+                         forward_level_f2_avx512);
     return rows;
   }
 #elif defined(OBJNERF_AVX2_HASHGRID)
   if (vectorised && f == 2) {
-    forward_f2_avx2(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size);
+    forward_f2_in_chunks(points.data_ptr<float>(), tables.data_ptr<float>(), rows.data_ptr<float>(), n, levels, table_size,
+                         forward_level_f2_avx2);
     return rows;
   }
 #endif
