@@ -67,7 +67,7 @@ def amx_mlp_here() -> bool:
 @functools.cache
 def float32_kernels_here() -> tuple[str, ...]:
     """The fused float32 MLP kernels (``csrc/mlp_f32.cpp``) built here, fastest first: ``avx512``
-    on CPUs with AVX-512, ``avx2`` on those with AVX2 and FMA (every x86-64 CPU since 2013)."""
+    on CPUs with AVX-512, ``avx2`` on those with AVX2 and FMA (nearly every x86-64 CPU since 2015)."""
     from objnerf.train import fused
 
     return tuple(fused.extension().mlp_f32_kernels()) if fused.available() else ()
@@ -81,8 +81,9 @@ def best_float32_kernel() -> str:
 
 @functools.cache
 def onednn_bfloat16_here() -> bool:
-    """Whether oneDNN computes bfloat16 products on this CPU (it needs AVX-512; on an AVX2-only
-    CPU such as AMD Zen 3 it cannot build the primitive, and torch's own product runs instead)."""
+    """Whether oneDNN computes bfloat16 products on this CPU (it needs AVX-512 or newer bfloat16
+    instructions; on an AVX2-only CPU such as AMD Zen 3 it cannot build the primitive, and torch's
+    own product runs instead)."""
     return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
