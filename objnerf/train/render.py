@@ -254,8 +254,7 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
     weights = [w.detach().to(dtype).contiguous() for w in field.density_net.weights()]
     features, outputs, evaluated = fused.extension().density_in_rounds(
         field.normalise(samples.positions(origins, directions)), samples.deltas, counts, encoding.tables.detach(),
-        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND,
-        kernel if kernel != "amx" else "")
+        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND, kernel)
     if int(evaluated.sum()) == len(samples.ray_indices):  # early in training every sample is evaluated
         rows, seen, seen_outputs = None, samples, outputs
     else:
