@@ -229,6 +229,8 @@ class TrainSettings:
     extrinsics_lr_start: float = MISSING
     extrinsics_lr_end: float = MISSING
     lr_end_fraction: float = MISSING
+    lr_start_factor: float = MISSING  # ours: the first steps' learning rate is this times lr ...
+    lr_start_steps: int = MISSING     # ... falling exponentially to the schedule's by this step
     adam_betas: list[float] = MISSING
     adam_eps: float = MISSING
     extrinsics_adam_betas: list[float] = MISSING

@@ -338,6 +338,24 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     assert resumed["iou"] > 0.5 and abs(resumed["iou"] - uninterrupted["iou"]) < 1e-3
 
 
+def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_dataset: Path):
+    """Each step's rate against the closed form lr * f^(k / K) * b^(1 - k / S) for k < S, where
+    the field's Adam reads it (and the schedule alone from step S on)."""
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = compose("train", [f"data={tiny_dataset}", "object=cup", "out_dir=/nonexistent", "train.steps=20",
+                            "train.rays_per_step=64", "train.lr=0.01", "train.lr_end_fraction=0.1",
+                            "train.lr_start_factor=4", "train.lr_start_steps=8", *SMALL_TRAIN[1:]])
+    trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+    rates = []
+    for _ in range(12):
+        trainer.train_step()
+        rates.append(trainer.field_optimizer.lr)
+    expected = [0.01 * 0.1 ** (k / 20) * 4.0 ** max(0.0, 1 - k / 8) for k in range(12)]
+    np.testing.assert_allclose(rates, expected, rtol=1e-12)
+    assert rates[0] == pytest.approx(0.04) and rates[8] == pytest.approx(0.01 * 0.1 ** 0.4)
+
+
 @pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
                                            ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split"),
                                            ("train.adam_betas=[0.9]", "train.adam_betas"),
@@ -347,6 +365,7 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
                                            ("train.samples_per_step=0", "train.samples_per_step"),
                                            ("train.positive_fraction=1.5", "train.positive_fraction"),
                                            ("train.rays_per_step=300000", "train.rays_per_step"),
+                                           ("train.lr_start_factor=0.5", "train.lr_start_factor"),
                                            ("eval.test_poses=noisy", "eval.test_poses")])
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)

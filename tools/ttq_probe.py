@@ -1,8 +1,9 @@
-"""``python tools/ttq_probe.py OVERRIDE [OVERRIDE ...]``: the step at which the bench's cup
+"""``python tools/ttq_probe.py OVERRIDES [OVERRIDES ...]``: the step at which the bench's cup
 first reaches the bench's quality (test views at depth MAE <= 1 cm and IoU >= 95 %, checked every
-2 s of training, as ``objnerf/bench.py`` checks it), once per training override, e.g.::
+2 s of training, as ``objnerf/bench.py`` checks it), once per argument; an argument holds one or
+more training overrides separated by spaces, e.g.::
 
-    python tools/ttq_probe.py train.positive_opacity_weight=0 train.positive_opacity_weight=0.1
+    python tools/ttq_probe.py train.positive_opacity_weight=0 "train.lr_start_factor=4 train.lr_start_steps=200"
 
 Run the bench once first: it renders the cup into ``results/bench-data``. Gives up after 400 steps.
 """
@@ -21,8 +22,8 @@ from objnerf.train.trainer import Trainer, prepare
 DATA = Path("results/bench-data/cup-320x240-100")
 
 
-def steps_to_quality(override: str, most_steps: int = 400, check_every_s: float = 2.0) -> tuple[int | None, float]:
-    cfg = bench.train_config(DATA, 2000, override)  # the schedule's length sets the learning-rate decay
+def steps_to_quality(overrides: str, most_steps: int = 400, check_every_s: float = 2.0) -> tuple[int | None, float]:
+    cfg = bench.train_config(DATA, 2000, *overrides.split())  # the schedule's length sets the learning-rate decay
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
     trained, next_check = 0.0, check_every_s
     while trainer.step_index < most_steps:

@@ -84,6 +84,31 @@ def next_ray_count(rays: int, target_samples: int, measured_samples: int, max_ra
     return min(rounded, max_rays)
 
 
+def field_learning_rate(step: int, steps: int, lr: float, end_fraction: float, start_factor: float = 1.0,
+                        start_steps: int = 0) -> float:
+    """The field's learning rate at ``step``: exponential decay from ``lr`` to
+    ``end_fraction * lr`` over the schedule's ``steps``, times a start factor that falls
+    exponentially from ``start_factor`` to 1 over the first ``start_steps`` steps:
+
+        lr_k = lr * end_fraction^(k / steps) * start_factor^max(0, 1 - k / start_steps)
+
+    >>> field_learning_rate(0, 2000, 0.01, 0.1)  # the schedule alone starts at lr ...
+    0.01
+    >>> round(field_learning_rate(2000, 2000, 0.01, 0.1), 6)  # ... and ends at a tenth of it
+    0.001
+    >>> round(field_learning_rate(0, 2000, 0.01, 0.1, 4.0, 200), 6)  # the first step at 4 lr
+    0.04
+    >>> round(field_learning_rate(100, 2000, 0.01, 0.1, 4.0, 200) / field_learning_rate(100, 2000, 0.01, 0.1), 6)
+    2.0
+    >>> field_learning_rate(200, 2000, 0.01, 0.1, 4.0, 200) == field_learning_rate(200, 2000, 0.01, 0.1)
+    True
+    """
+    rate = lr * end_fraction ** (step / max(1, steps))
+    if start_steps > 0 and step < start_steps:
+        rate *= start_factor ** (1 - step / start_steps)
+    return rate
+
+
 def fingerprint(cfg: DictConfig, compute: dict) -> str:
     """What a checkpoint must match to be resumed: the whole config except where it is written,
     and how it is computed (``compute``: another host may pick other kernels or MLP precision)."""
@@ -142,9 +167,11 @@ class Trainer:
 
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
-        progress = self.step_index / max(1, self.cfg.train.steps)
-        self.field_optimizer.lr = self.cfg.train.lr * self.cfg.train.lr_end_fraction**progress
-        start, end = self.cfg.train.extrinsics_lr_start, self.cfg.train.extrinsics_lr_end
+        t = self.cfg.train
+        self.field_optimizer.lr = field_learning_rate(self.step_index, t.steps, t.lr, t.lr_end_fraction,
+                                                      t.lr_start_factor, t.lr_start_steps)
+        progress = self.step_index / max(1, t.steps)
+        start, end = t.extrinsics_lr_start, t.extrinsics_lr_end
         self.pose_optimizer.lr = start * (end / start) ** progress  # the paper: exponential decay
 
     # -- one step ---------------------------------------------------------------------
