@@ -366,6 +366,7 @@ def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_data
                                            ("train.positive_fraction=1.5", "train.positive_fraction"),
                                            ("train.rays_per_step=300000", "train.rays_per_step"),
                                            ("train.lr_start_factor=0.5", "train.lr_start_factor"),
+                                           ("train.lr_start_steps=-1", "train.lr_start_steps"),
                                            ("eval.test_poses=noisy", "eval.test_poses")])
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)

@@ -1,26 +1,26 @@
 """What each of the first steps costs, and why (docs/performance.md, twelfth round).
 
 ``python tools/early_steps.py DATASET OBJECT STEPS [train overrides ...]``: trains OBJECT on
-DATASET with the default config (a 2000-step schedule, as the bench's, unless an override sets
-``train.steps``) for STEPS steps and prints a line a step: its milliseconds (optimisation and
-grid refresh), the samples through the field, and after it the share of the occupancy grid's
-cells marked occupied and the mean of their density estimates (the grid marks a cell above the
-smaller of that mean and its threshold).
+DATASET with the bench's config (the default, on a 2000-step schedule) for STEPS steps and
+prints a line a step: its milliseconds (optimisation and grid refresh), the samples through the
+field, and after it the share of the occupancy grid's cells marked occupied and the mean of their
+density estimates (the grid marks a cell above the smaller of that mean and its threshold).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import torch
 
-from objnerf.cli import compose
+from objnerf import bench
 from objnerf.train.trainer import Trainer, prepare
 
 
 def main(data: str, obj: str, steps: int, overrides: list[str]) -> None:
-    cfg = compose("train", [f"data={data}", f"object={obj}", "out_dir=/nonexistent", "train.steps=2000", *overrides])
+    cfg = bench.train_config(Path(data), 2000, *overrides, obj=obj)
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
     grid = trainer.grid
     print(f"grid threshold: density {grid.threshold:.3g}")

@@ -29,14 +29,10 @@ positive_opacity_weight: 0.1  # ours (objnerf/train/losses.py): -log O on positi
 optimize_extrinsics: false
 lr: 0.01                 # Instant-NGP
 lr_end_fraction: 0.1     # ours: the field's learning rate decays exponentially to this fraction of lr
-# ours, off by default: the field's rate starts at lr_start_factor x the schedule's and falls
-# exponentially to it by step lr_start_steps. On clean data it trains sooner: at 4 and 200 the
-# bench's cup reaches its quality at step 59, not 127 (10.6 against 25.3 s, tools/ttq_probe.py);
-# after 2000 steps on four objects IoU moves under 0.3 points, chamfer improves on three, depth
-# MAE worsens on three (the cup 0.159 against 0.115 cm), PSNR falls 0.2 to 1.0 dB on three.
-# With noisy poses it costs dearly: the field fits the wrong poses before the extrinsics move
-# (the cup at 2 cm and 3 deg, extrinsics on: IoU 82.6 against 93.0 %, depth MAE 2.65 against
-# 1.37 cm). docs/performance.md, twelfth round.
+# ours, off by default (1 and 0): the field's rate starts at lr_start_factor x the schedule's
+# and falls exponentially to it by step lr_start_steps. At 4 and 200 the bench's cup reaches its
+# quality in half the steps, but with noisy poses and optimize_extrinsics the field fits the
+# wrong poses before they move (IoU 82.6 against 93.0 %); docs/performance.md, twelfth round.
 lr_start_factor: 1.0
 lr_start_steps: 0
 adam_betas: [0.9, 0.99]  # Instant-NGP

@@ -86,9 +86,10 @@ def check_config(cfg: DictConfig) -> None:
     for key in ("occupancy_decay", "depth_max_transmittance", "early_stop_transmittance", "lr_end_fraction"):
         if not 0 <= t[key] <= 1:
             raise ConfigError(f"train.{key}", f"must be in [0, 1], got {t[key]}")
-    if t.lr_start_factor < 1 or t.lr_start_steps < 0:
-        raise ConfigError("train.lr_start_factor", f"need lr_start_factor >= 1 and lr_start_steps >= 0, "
-                          f"got {t.lr_start_factor} and {t.lr_start_steps}")
+    if t.lr_start_factor < 1:
+        raise ConfigError("train.lr_start_factor", f"must be at least 1 (1: no boosted start), got {t.lr_start_factor}")
+    if t.lr_start_steps < 0:
+        raise ConfigError("train.lr_start_steps", f"must be at least 0, got {t.lr_start_steps}")
     if not 0 < t.occupancy_threshold < 1:
         raise ConfigError("train.occupancy_threshold", f"must be in (0, 1), got {t.occupancy_threshold}")
     for key in ("adam_betas", "extrinsics_adam_betas"):
