@@ -237,6 +237,8 @@ class TrainSettings:
     extrinsics_adam_eps: float = MISSING
     depth_max_transmittance: float = MISSING
     samples_per_diagonal: int = MISSING
+    coarse_samples_per_diagonal: Optional[int] = MISSING  # ours: the first steps march at most this many; null: off
+    coarse_march_steps: int = MISSING                     # ... for this many steps
     early_stop_transmittance: float = MISSING
     occupancy_resolution: int = MISSING
     occupancy_update_every: int = MISSING

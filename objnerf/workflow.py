@@ -181,8 +181,8 @@ def all_runs(experiments: dict[str, Experiment]) -> list[Run]:
 
 
 def _overrides(prefix: str, values: dict) -> list[str]:
-    """Hydra ``key=value`` arguments for a (nested) block of a profile."""
-    return [f"{key}={value}" for key, value in flatten(values, prefix).items()]
+    """Hydra ``key=value`` arguments for a (nested) block of a profile (a null as Hydra's ``null``)."""
+    return [f"{key}={'null' if value is None else value}" for key, value in flatten(values, prefix).items()]
 
 
 def render_args(scene: str, profile: Profile, experiments: dict[str, Experiment]) -> list[str]:

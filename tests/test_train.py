@@ -356,6 +356,29 @@ def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_data
     assert rates[0] == pytest.approx(0.04) and rates[8] == pytest.approx(0.01 * 0.1 ** 0.4)
 
 
+def test_the_first_steps_march_coarser(tiny_dataset: Path):
+    """With train.coarse_samples_per_diagonal=32 of 128 the first two steps march 4 times the
+    step (a quarter of the samples on the cold grid, against the same seed marching every step
+    fine), then the fine one; a coarse count at or above samples_per_diagonal changes nothing."""
+    from objnerf.train.trainer import Trainer, prepare
+
+    def trainer(*overrides: str) -> Trainer:
+        cfg = compose("train", [f"data={tiny_dataset}", "object=cup", "out_dir=/nonexistent", "train.steps=20",
+                                "train.rays_per_step=256", *SMALL_TRAIN[1:], "train.coarse_march_steps=2", *overrides])
+        return Trainer(cfg, prepare(cfg), torch.device("cpu"))
+
+    coarse, fine = trainer("train.coarse_samples_per_diagonal=32"), trainer("train.coarse_samples_per_diagonal=null")
+    diagonal = float(np.linalg.norm(coarse.setup.target.aabb[1] - coarse.setup.target.aabb[0]))
+    assert coarse.march_step() == pytest.approx(diagonal / 32) and fine.march_step() == pytest.approx(diagonal / 128)
+    (_, coarse_samples), (_, fine_samples) = coarse.train_step(), fine.train_step()
+    assert 0.2 < coarse_samples / fine_samples < 0.3, (coarse_samples, fine_samples)
+    coarse.train_step()
+    assert coarse.march_step() == pytest.approx(diagonal / 128)  # from step 2 on
+
+    same, off = trainer("train.coarse_samples_per_diagonal=128"), trainer("train.coarse_samples_per_diagonal=null")
+    assert [same.train_step() for _ in range(3)] == [off.train_step() for _ in range(3)]
+
+
 @pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
                                            ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split"),
                                            ("train.adam_betas=[0.9]", "train.adam_betas"),
@@ -367,6 +390,8 @@ def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_data
                                            ("train.rays_per_step=300000", "train.rays_per_step"),
                                            ("train.lr_start_factor=0.5", "train.lr_start_factor"),
                                            ("train.lr_start_steps=-1", "train.lr_start_steps"),
+                                           ("train.coarse_samples_per_diagonal=0", "train.coarse_samples_per_diagonal"),
+                                           ("train.coarse_march_steps=-1", "train.coarse_march_steps"),
                                            ("eval.test_poses=noisy", "eval.test_poses")])
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)

@@ -175,6 +175,21 @@ def test_slurm_profile_dry_run():
     assert jobs["total"] == sum(count for name, count in jobs.items() if name != "total")
 
 
+def test_every_profile_composes_its_stage_configs():
+    """Each shipped profile's render, poses, masks and training configs compose as the DAG would
+    compose them; a profile's null (measure: no coarse start) reaches training as null."""
+    from objnerf.cli import compose
+
+    for name in sorted(p.stem for p in (REPO / "conf" / "profile").glob("*.yaml")):
+        profile, experiments = study.load_profile(name)
+        study.check_stage_configs(profile, experiments)
+    profile, experiments = study.load_profile("measure")
+    run = study.all_runs(experiments)[0]
+    args = study.train_args(run.split, Path(run.run_dir).name, profile)
+    assert "train.coarse_samples_per_diagonal=null" in args
+    assert compose("train", ["data=x", "out_dir=y", *args]).train.coarse_samples_per_diagonal is None
+
+
 def test_config_typos_fail_before_any_job(tmp_path: Path):
     """A mistyped workflow key, and a mistyped stage key in a profile, each stop the dry run with
     the key named, before anything is written."""

@@ -17,6 +17,7 @@ train:
   occupancy_resolution: 32
   occupancy_update_every_step_until: 64
   occupancy_refresh_unoccupied_share: 1.0   # every cell at every refresh, as these profiles were measured
+  coarse_samples_per_diagonal: null          # every step at the fine step, as these were measured
 eval:
   previews: 2
 experiments:

@@ -42,6 +42,13 @@ extrinsics_lr_end: 1.0e-5     # ... to this
 extrinsics_adam_betas: [0.9, 0.99]   # the paper
 extrinsics_adam_eps: 1.0e-9          # the paper
 samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / this
+# ours: the first coarse_march_steps steps march at most coarse_samples_per_diagonal samples
+# per diagonal (4 times the step here). A young field is smooth and marks about half the grid's
+# cells, so those steps carry most of the samples; at the coarser step the bench's cup reaches its
+# quality at the same step in under half the time (docs/performance.md, thirteenth round).
+# null: every step at samples_per_diagonal. Never finer: the profiles' 96 and 128 are left as they are.
+coarse_samples_per_diagonal: 128
+coarse_march_steps: 128
 early_stop_transmittance: 1.0e-4   # samples behind this transmittance are dropped (0: keep all)
 # cells per side of the occupancy grid over the loose box. 64 (was 32): 17 % fewer samples a step
 # and better depth at the paper's 2000 x 4096 rays (the bench's cup: 164.5 against 175.3 s, depth

@@ -109,6 +109,27 @@ def field_learning_rate(step: int, steps: int, lr: float, end_fraction: float, s
     return rate
 
 
+def march_step(step: int, fine_step: float, samples_per_diagonal: int, coarse_samples_per_diagonal: int | None,
+               coarse_steps: int) -> float:
+    """Metres between a ray's samples at training step ``step``: for the first ``coarse_steps``
+    steps the box's diagonal over ``coarse_samples_per_diagonal`` where that is coarser, then the
+    fine step (``fine_step``, the diagonal over ``samples_per_diagonal``):
+
+        step_k = diagonal / min(samples_per_diagonal, coarse_samples_per_diagonal)   (k < coarse_steps)
+        step_k = diagonal / samples_per_diagonal                                     (otherwise)
+
+    >>> march_step(0, 0.001, 512, 128, 128)  # a 0.512 m diagonal: 4 mm apart at first ...
+    0.004
+    >>> march_step(128, 0.001, 512, 128, 128)  # ... 1 mm from step 128 on
+    0.001
+    >>> march_step(0, 0.001, 512, None, 128), march_step(0, 0.001, 128, 512, 128)  # off; never finer
+    (0.001, 0.001)
+    """
+    if coarse_samples_per_diagonal is None or step >= coarse_steps or coarse_samples_per_diagonal >= samples_per_diagonal:
+        return fine_step
+    return fine_step * samples_per_diagonal / coarse_samples_per_diagonal
+
+
 def fingerprint(cfg: DictConfig, compute: dict) -> str:
     """What a checkpoint must match to be resumed: the whole config except where it is written,
     and how it is computed (``compute``: another host may pick other kernels or MLP precision)."""
@@ -174,6 +195,12 @@ class Trainer:
         start, end = t.extrinsics_lr_start, t.extrinsics_lr_end
         self.pose_optimizer.lr = start * (end / start) ** progress  # the paper: exponential decay
 
+    def march_step(self) -> float:
+        """This step's metres between samples (:func:`march_step`: coarser for the first steps)."""
+        t = self.cfg.train
+        return march_step(self.step_index, self.setup.step, t.samples_per_diagonal, t.coarse_samples_per_diagonal,
+                          t.coarse_march_steps)
+
     # -- one step ---------------------------------------------------------------------
     def train_step(self) -> tuple[float, int]:
         """One optimisation step, then the occupancy grid's refresh when due; (loss, samples)."""
@@ -216,7 +243,7 @@ class Trainer:
             return values.index_select(0, rays)
 
         out = render_rays(self.field, of_hits(origins), of_hits(directions), of_hits(t_near), of_hits(t_far), self.grid,
-                          self.setup.step, self.setup.max_samples, of_hits(background), of_hits(jitter),
+                          self.march_step(), self.setup.max_samples, of_hits(background), of_hits(jitter),
                           early_stop_transmittance=cfg.early_stop_transmittance,
                           terminate_in_rounds=self.terminate_in_rounds)
         # the next step's termination pass in rounds where this one dropped many samples (the same
