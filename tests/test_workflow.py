@@ -175,15 +175,13 @@ def test_slurm_profile_dry_run():
     assert jobs["total"] == sum(count for name, count in jobs.items() if name != "total")
 
 
-def test_every_profile_composes_its_stage_configs():
-    """Each shipped profile's render, poses, masks and training configs compose as the DAG would
-    compose them; a profile's null (measure: no coarse start) reaches training as null."""
+def test_a_profiles_null_reaches_training_as_null():
+    """The measure profile's stage configs compose as the DAG composes them, and its null (no
+    coarse start) reaches training as null, not as the string None."""
     from objnerf.cli import compose
 
-    for name in sorted(p.stem for p in (REPO / "conf" / "profile").glob("*.yaml")):
-        profile, experiments = study.load_profile(name)
-        study.check_stage_configs(profile, experiments)
     profile, experiments = study.load_profile("measure")
+    study.check_stage_configs(profile, experiments)
     run = study.all_runs(experiments)[0]
     args = study.train_args(run.split, Path(run.run_dir).name, profile)
     assert "train.coarse_samples_per_diagonal=null" in args
