@@ -127,19 +127,24 @@ def test_a_stage_killed_in_structure_from_motion_reruns_cleanly(diorama_sequence
     left beside it."""
     out = tmp_path / "poses_sfm"
     database = tmp_path / ".poses_sfm.sfm.partial" / "database.db"
+    # left in the killed attempt's folder: the next attempt's database counts only once the
+    # stage has cleared that folder (else the wait below could see the old one and kill the
+    # stage while it clears)
+    stale = database.parent / "stale"
     command = [sys.executable, "-m", "objnerf.poses", f"in_dir={diorama_sequence}", f"out_dir={out}", "poses=sfm",
                "poses.threads=1"]
     for delay in (0.0, 1.0):
         process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    start_new_session=True)
         deadline = time.time() + 300
-        while not database.exists() and process.poll() is None and time.time() < deadline:
+        while (stale.exists() or not database.exists()) and process.poll() is None and time.time() < deadline:
             time.sleep(0.01)
         time.sleep(delay)
         assert process.poll() is None, "structure from motion ended before the kill"
         os.killpg(process.pid, signal.SIGKILL)
         process.wait()
         assert not out.exists() and database.exists()  # killed mid-way, its work folder left behind
+        stale.touch()
     result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     assert (out / "transforms.json").exists()
