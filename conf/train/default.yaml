@@ -43,9 +43,9 @@ extrinsics_adam_betas: [0.9, 0.99]   # the paper
 extrinsics_adam_eps: 1.0e-9          # the paper
 samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / this
 # ours: the first coarse_march_steps steps march at most coarse_samples_per_diagonal samples
-# per diagonal (4 times the step here). A young field is smooth and marks about half the grid's
+# per diagonal (4 times the step here). A young field has little detail yet and marks about half the grid's
 # cells, so those steps carry most of the samples; at the coarser step the bench's cup reaches its
-# quality at the same step in under half the time (docs/performance.md, thirteenth round).
+# quality at about the same step in under half the time (docs/performance.md, thirteenth round).
 # null: every step at samples_per_diagonal. Never finer: the profiles' 96 and 128 are left as they are.
 coarse_samples_per_diagonal: 128
 coarse_march_steps: 128
