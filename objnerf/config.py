@@ -239,6 +239,8 @@ class TrainSettings:
     samples_per_diagonal: int = MISSING
     coarse_samples_per_diagonal: Optional[int] = MISSING  # ours: the first steps march at most this many; null: off
     coarse_march_steps: int = MISSING                     # ... for this many steps
+    medium_samples_per_diagonal: Optional[int] = MISSING  # ours: then at most this many; null: off
+    medium_march_steps: int = MISSING                     # ... until this step
     early_stop_transmittance: float = MISSING
     occupancy_resolution: int = MISSING
     occupancy_update_every: int = MISSING

@@ -357,25 +357,32 @@ def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_data
 
 
 def test_the_first_steps_march_coarser(tiny_dataset: Path):
-    """With train.coarse_samples_per_diagonal=32 of 128 the first two steps march 4 times the
-    step (a quarter of the samples on the cold grid, against the same seed marching every step
-    fine), then the fine one; a coarse count at or above samples_per_diagonal changes nothing."""
+    """With train.coarse_samples_per_diagonal=32 and train.medium_samples_per_diagonal=64 of 128,
+    the first two steps march 4 times the step (a quarter of the samples on the cold grid, against
+    the same seed marching every step fine), the next two twice, then the fine one; counts at or
+    above samples_per_diagonal change nothing."""
     from objnerf.train.trainer import Trainer, prepare
 
-    def trainer(*overrides: str) -> Trainer:
+    def trainer(coarse: str, medium: str) -> Trainer:
         cfg = compose("train", [f"data={tiny_dataset}", "object=cup", "out_dir=/nonexistent", "train.steps=20",
-                                "train.rays_per_step=256", *SMALL_TRAIN[1:], "train.coarse_march_steps=2", *overrides])
+                                "train.rays_per_step=256", *SMALL_TRAIN[1:], "train.coarse_march_steps=2",
+                                "train.medium_march_steps=4", f"train.coarse_samples_per_diagonal={coarse}",
+                                f"train.medium_samples_per_diagonal={medium}"])
         return Trainer(cfg, prepare(cfg), torch.device("cpu"))
 
-    coarse, fine = trainer("train.coarse_samples_per_diagonal=32"), trainer("train.coarse_samples_per_diagonal=null")
+    coarse, fine = trainer("32", "64"), trainer("null", "null")
     diagonal = float(np.linalg.norm(coarse.setup.target.aabb[1] - coarse.setup.target.aabb[0]))
     assert coarse.march_step() == pytest.approx(diagonal / 32) and fine.march_step() == pytest.approx(diagonal / 128)
     (_, coarse_samples), (_, fine_samples) = coarse.train_step(), fine.train_step()
     assert 0.2 < coarse_samples / fine_samples < 0.3, (coarse_samples, fine_samples)
-    coarse.train_step()
-    assert coarse.march_step() == pytest.approx(diagonal / 128)  # from step 2 on
+    steps = []
+    for _ in range(4):
+        coarse.train_step()
+        steps.append(coarse.march_step() * 128 / diagonal)  # in fine steps, from step 2 on
+    assert steps == pytest.approx([2, 2, 1, 1])
+    assert trainer("null", "64").march_step() == pytest.approx(diagonal / 64)  # a null phase is skipped
 
-    same, off = trainer("train.coarse_samples_per_diagonal=128"), trainer("train.coarse_samples_per_diagonal=null")
+    same, off = trainer("128", "256"), trainer("null", "null")
     assert [same.train_step() for _ in range(3)] == [off.train_step() for _ in range(3)]
 
 
@@ -392,6 +399,8 @@ def test_the_first_steps_march_coarser(tiny_dataset: Path):
                                            ("train.lr_start_steps=-1", "train.lr_start_steps"),
                                            ("train.coarse_samples_per_diagonal=0", "train.coarse_samples_per_diagonal"),
                                            ("train.coarse_march_steps=-1", "train.coarse_march_steps"),
+                                           ("train.medium_samples_per_diagonal=0", "train.medium_samples_per_diagonal"),
+                                           ("train.medium_march_steps=-1", "train.medium_march_steps"),
                                            ("eval.test_poses=noisy", "eval.test_poses")])
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)

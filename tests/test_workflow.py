@@ -190,7 +190,8 @@ def test_a_profiles_null_reaches_training_as_null():
     run = study.all_runs(experiments)[0]
     args = study.train_args(run.split, Path(run.run_dir).name, profile)
     assert "train.coarse_samples_per_diagonal=null" in args
-    assert compose("train", ["data=x", "out_dir=y", *args]).train.coarse_samples_per_diagonal is None
+    train = compose("train", ["data=x", "out_dir=y", *args]).train
+    assert train.coarse_samples_per_diagonal is None and train.medium_samples_per_diagonal is None
 
 
 def test_config_typos_fail_before_any_job(tmp_path: Path):

@@ -18,6 +18,7 @@ train:
   occupancy_update_every_step_until: 64
   occupancy_refresh_unoccupied_share: 1.0   # every cell at every refresh, as these profiles were measured
   coarse_samples_per_diagonal: null          # every step at the fine step, as these were measured
+  medium_samples_per_diagonal: null
 eval:
   previews: 2
 experiments:

@@ -46,9 +46,14 @@ samples_per_diagonal: 512     # ray-marching step: the loose box's diagonal / th
 # per diagonal (4 times the step here). A young field has little detail yet and marks about half the grid's
 # cells, so those steps carry most of the samples; at the coarser step the bench's cup reaches its
 # quality at about the same step in under half the time (docs/performance.md, thirteenth round).
-# null: every step at samples_per_diagonal. Never finer: the profiles' 96 and 128 are left as they are.
+# Then, until step medium_march_steps, at most medium_samples_per_diagonal (twice the step): the
+# schedule's steps up to 1000 carry about 70 % of its samples, and the cup ends as good with 18 %
+# less training (docs/performance.md, fourteenth round).
+# null: that phase at samples_per_diagonal. Never finer: the profiles' 96 and 128 are left as they are.
 coarse_samples_per_diagonal: 128
 coarse_march_steps: 128
+medium_samples_per_diagonal: 256
+medium_march_steps: 1000
 early_stop_transmittance: 1.0e-4   # samples behind this transmittance are dropped (0: keep all)
 # cells per side of the occupancy grid over the loose box. 64 (was 32): 17 % fewer samples a step
 # and better depth at the paper's 2000 x 4096 rays (the bench's cup: 164.5 against 175.3 s, depth

@@ -55,7 +55,7 @@ def check_config(cfg: DictConfig) -> None:
         if t[key] < 1:
             raise ConfigError(f"train.{key}", f"must be at least 1, got {t[key]}")
     for key in ("depth_weight", "surface_colour_weight", "positive_opacity_weight", "threads", "occupancy_update_every_step_until",
-                "occupancy_refresh_all_until", "coarse_march_steps"):
+                "occupancy_refresh_all_until", "coarse_march_steps", "medium_march_steps"):
         if t[key] < 0:
             raise ConfigError(f"train.{key}", f"must be at least 0, got {t[key]}")
     if not 0 < t.occupancy_refresh_unoccupied_share <= 1:
@@ -63,9 +63,9 @@ def check_config(cfg: DictConfig) -> None:
                           f"must be in (0, 1] (1: every refresh evaluates every cell), got {t.occupancy_refresh_unoccupied_share}")
     if t.samples_per_step is not None and t.samples_per_step < 1:
         raise ConfigError("train.samples_per_step", f"must be null (a fixed rays_per_step) or at least 1, got {t.samples_per_step}")
-    if t.coarse_samples_per_diagonal is not None and t.coarse_samples_per_diagonal < 1:
-        raise ConfigError("train.coarse_samples_per_diagonal",
-                          f"must be null (every step at samples_per_diagonal) or at least 1, got {t.coarse_samples_per_diagonal}")
+    for key in ("coarse_samples_per_diagonal", "medium_samples_per_diagonal"):
+        if t[key] is not None and t[key] < 1:
+            raise ConfigError(f"train.{key}", f"must be null (off: that phase at samples_per_diagonal) or at least 1, got {t[key]}")
     if t.positive_fraction is not None and not 0 < t.positive_fraction < 1:
         raise ConfigError("train.positive_fraction", f"must be null (a uniform draw) or in (0, 1), got {t.positive_fraction}")
     robust = t.robust

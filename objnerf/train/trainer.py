@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,25 +110,29 @@ def field_learning_rate(step: int, steps: int, lr: float, end_fraction: float, s
     return rate
 
 
-def march_step(step: int, fine_step: float, samples_per_diagonal: int, coarse_samples_per_diagonal: int | None,
-               coarse_steps: int) -> float:
-    """Metres between a ray's samples at training step ``step``: for the first ``coarse_steps``
-    steps the box's diagonal over ``coarse_samples_per_diagonal`` where that is coarser, then the
-    fine step (``fine_step``, the diagonal over ``samples_per_diagonal``):
+def march_step(step: int, fine_step: float, samples_per_diagonal: int,
+               phases: Sequence[tuple[int | None, int]]) -> float:
+    """Metres between a ray's samples at training step ``step``. ``phases`` are (samples per
+    diagonal, until step) pairs in order: the first whose step is not reached and whose count is
+    not null marches at the box's diagonal over that count where that is coarser; after the last,
+    the fine step (``fine_step``, the diagonal over ``samples_per_diagonal``):
 
-        step_k = diagonal / min(samples_per_diagonal, coarse_samples_per_diagonal)   (k < coarse_steps)
-        step_k = diagonal / samples_per_diagonal                                     (otherwise)
+        step_k = diagonal / min(samples_per_diagonal, n_p)   (p the first phase with k < until_p)
+        step_k = diagonal / samples_per_diagonal             (k past every phase)
 
-    >>> march_step(0, 0.001, 512, 128, 128)  # a 0.512 m diagonal: 4 mm apart at first ...
-    0.004
-    >>> march_step(128, 0.001, 512, 128, 128)  # ... 1 mm from step 128 on
+    >>> phases = [(128, 128), (256, 1000)]  # the default: 4 times, then twice the fine step
+    >>> march_step(0, 0.001, 512, phases), march_step(128, 0.001, 512, phases)  # a 0.512 m diagonal
+    (0.004, 0.002)
+    >>> march_step(1000, 0.001, 512, phases)  # 1 mm from step 1000 on
     0.001
-    >>> march_step(0, 0.001, 512, None, 128), march_step(0, 0.001, 128, 512, 128)  # off; never finer
-    (0.001, 0.001)
+    >>> march_step(0, 0.001, 512, [(None, 128), (256, 1000)]), march_step(0, 0.001, 128, phases)  # off; never finer
+    (0.002, 0.001)
     """
-    if coarse_samples_per_diagonal is None or step >= coarse_steps or coarse_samples_per_diagonal >= samples_per_diagonal:
-        return fine_step
-    return fine_step * samples_per_diagonal / coarse_samples_per_diagonal
+    for count, until in phases:
+        if count is not None and step < until:
+            # not fine_step * n / n: for n = 96 that rounds, and the profiles' runs would move
+            return fine_step if count >= samples_per_diagonal else fine_step * samples_per_diagonal / count
+    return fine_step
 
 
 def fingerprint(cfg: DictConfig, compute: dict) -> str:
@@ -198,8 +203,9 @@ class Trainer:
     def march_step(self) -> float:
         """This step's metres between samples (:func:`march_step`: coarser for the first steps)."""
         t = self.cfg.train
-        return march_step(self.step_index, self.setup.step, t.samples_per_diagonal, t.coarse_samples_per_diagonal,
-                          t.coarse_march_steps)
+        return march_step(self.step_index, self.setup.step, t.samples_per_diagonal,
+                          [(t.coarse_samples_per_diagonal, t.coarse_march_steps),
+                           (t.medium_samples_per_diagonal, t.medium_march_steps)])
 
     # -- one step ---------------------------------------------------------------------
     def train_step(self) -> tuple[float, int]:
