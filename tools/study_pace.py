@@ -39,14 +39,17 @@ def main(dataset: Path, profile_name: str, run: str, jobs: int, threads: int) ->
             log = open(Path(scratch) / f"job{job}.log", "w")
             command = [sys.executable, "-m", "objnerf.train", f"data={dataset}", f"out_dir={out}", *overrides]
             process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
-            running[process.pid] = (job, out, log)
+            running[process.pid] = (job, out, log, process)
         print(" ".join(["python -m objnerf.train", f"data={dataset}", "out_dir=...", *overrides]))
         while running:
             pid, status, usage = os.wait4(-1, 0)
-            job, out, log = running.pop(pid)
+            job, out, log, _ = running.pop(pid)
             log.close()
             wall = time.perf_counter() - started
             if os.waitstatus_to_exitcode(status) != 0:
+                for *_, other in running.values():  # the others' timings would mean nothing now
+                    other.kill()
+                    other.wait()
                 sys.exit(f"job {job} failed; its log:\n" + (Path(scratch) / f"job{job}.log").read_text()[-4000:])
             metrics = json.loads((out / "metrics.json").read_text())
             print(f"job {job}: {wall:.1f} s wall, {metrics['train_seconds']:.1f} s training, "
