@@ -3,9 +3,9 @@
 ``python tools/job_overhead.py DATASET PROFILE RUN``: on one thread, as a workflow job runs,
 times the imports a job starts with, composing its config (the overrides ``tools/job_args.py``
 gives), loading its views into the ray pool (``prepare``), building the trainer, its first step,
-and three saves of its checkpoint (a job saves one every ``train.checkpoint_every`` steps), and prints each with
-the checkpoint's size. Evaluation is not timed here: it depends on the trained field
-(``tools/study_pace.py`` times whole jobs).
+and three saves of its checkpoint (a job saves one every ``train.checkpoint_every`` steps, with
+its size). Evaluation is not timed here: it depends on the trained field (``tools/study_pace.py``
+times whole jobs).
 """
 
 from __future__ import annotations
