@@ -16,8 +16,10 @@ import scipy.linalg
 import torch
 
 from objnerf.cli import compose
+from objnerf.errors import ObjnerfError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
-from objnerf.train.rays import MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, hat, intersect_aabb, se3_exp
+from objnerf.train.rays import (MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, camera_directions, hat, intersect_aabb,
+                                se3_exp, world_rays)
 from objnerf.train.render import (OccupancyGrid, compositing_weights, exclusive_sum_by_ray, march_rays,
                                    march_rays_reference, march_steps)
 from tests.conftest import REPO, SMALL_TRAIN, render_once, run_stage
@@ -157,6 +159,53 @@ def test_ray_regions_in_a_hand_built_two_object_scene():
     t_near = {k: intersect_aabb(origins, directions, torch.tensor(b, dtype=torch.float32))[0] for k, b in boxes.items()}
     regions = assign_regions(ids, 1, t_near[1], t_near)
     assert regions.tolist() == [POSITIVE, MASKED, NEGATIVE, NEGATIVE, NEGATIVE, MISSES]
+
+
+def look_at(eye: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Camera-to-world (OpenGL: -z forward) of a camera at ``eye`` looking at ``centre``."""
+    back = (eye - centre) / np.linalg.norm(eye - centre)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([right, np.cross(back, right), back], axis=1)
+    c2w[:3, 3] = eye
+    return c2w
+
+
+def test_pixel_regions_match_casting_every_pixel():
+    """The pool's regions, cast only in the box's window of pixels, against every pixel's ray:
+    cameras far and near, the box at the image's edge, half behind the camera, behind it, and a
+    camera inside it; three other boxes, one in front of the target's."""
+    from objnerf.dataset import Intrinsics, SceneObject
+    from objnerf.train.data import box_window, pixel_regions
+
+    intr = Intrinsics(fl_x=90.0, fl_y=80.0, cx=61.0, cy=44.5, w=120, h=90)
+    box = lambda lo, hi, i: SceneObject(i, f"o{i}", np.array([lo, hi], float), np.array([lo, hi], float))  # noqa: E731
+    target = box([-0.08, -0.07, -0.02], [0.09, 0.07, 0.08], 1)
+    objects = [target, box([0.1, -0.1, 0.0], [0.2, 0.0, 0.1], 2), box([-0.3, -0.05, 0.0], [-0.2, 0.05, 0.1], 3),
+               box([-0.02, 0.1, 0.0], [0.03, 0.15, 0.05], 4)]
+    centre = np.array([0.005, 0.0, 0.03])
+    rng = np.random.default_rng(5)
+    cameras = [look_at(centre + r * d / np.linalg.norm(d), centre) for r in (0.3, 0.6, 1.5)
+               for d in rng.normal(size=(4, 3)) + [0.0, 0.0, 1.0]]
+    edge = look_at(np.array([0.6, 0.0, 0.3]), np.array([0.6 * 0.2, 0.35, 0.3 * 0.8]))  # the box near a corner of the view
+    half_behind = look_at(np.array([0.0, 0.0, 0.03]), np.array([1.0, 0.0, 0.03]))  # at the box's middle, looking out
+    behind = look_at(np.array([0.5, 0.0, 0.03]), np.array([1.5, 0.0, 0.03]))
+    cameras += [edge, half_behind, behind]
+    windowed = 0
+    for c2w in cameras:
+        ids = rng.integers(0, 5, size=(intr.h, intr.w))
+        v, u = torch.meshgrid(torch.arange(intr.h, dtype=torch.float64), torch.arange(intr.w, dtype=torch.float64), indexing="ij")
+        dirs = camera_directions(u.reshape(-1), v.reshape(-1), intr.fl_x, intr.fl_y, intr.cx, intr.cy)
+        origins, directions, _ = world_rays(torch.from_numpy(c2w), dirs)
+        t_near = {o.id: intersect_aabb(origins, directions, torch.from_numpy(o.aabb))[0] for o in objects}
+        everywhere = assign_regions(torch.from_numpy(ids.reshape(-1)), 1, t_near[1], t_near).reshape(intr.h, intr.w).numpy()
+        np.testing.assert_array_equal(pixel_regions(ids, c2w, intr, target, objects), everywhere)
+        rows, cols = box_window(target.aabb, c2w, intr)
+        windowed += (rows.stop - rows.start) * (cols.stop - cols.start) < intr.h * intr.w
+    positive = [(pixel_regions(np.ones((intr.h, intr.w), int), c2w, intr, target, objects) == POSITIVE).sum() for c2w in cameras]
+    assert min(positive[:-3]) > 0 and positive[-3] > 0 and positive[-2] > 0 and positive[-1] == 0, positive
+    assert windowed >= 10, windowed  # most cameras cast only part of the image
 
 
 def test_se3_exp_against_the_matrix_exponential():
@@ -311,6 +360,49 @@ def test_the_papers_unnormalised_depth_is_the_normalised_one_times_opacity(cup_c
     np.testing.assert_allclose(view.depth_z_unnormalised[seen], (view.depth_z * view.opacity)[seen], rtol=1e-4, atol=1e-6)
 
 
+def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Path, tmp_path: Path):
+    """Evaluation's renders in rounds (``render_view(in_rounds=True)``, what a trained field's
+    evaluation uses), chunk by chunk as training decides (None), and in one pass: the same
+    pixels, bit for bit, with the rounds evaluating fewer samples than were marched."""
+    from objnerf.train import fused
+    from objnerf.train.evaluate import render_view
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = compose("train", [f"data={cup_close}", "object=cup", f"out_dir={tmp_path / 'run'}", *SMALL_TRAIN])
+    setup = prepare(cfg)
+    trainer = Trainer(cfg, setup, torch.device("cpu"))
+    for _ in range(60):
+        trainer.train_step()
+    assert trainer.field.rounds_here(torch.zeros(1)), "the fused kernels build here, with a fused density MLP"
+    marched_and_evaluated = []
+    extension = fused.extension()
+
+    class Counting:  # the extension, counting what the rounds evaluate
+        def __getattr__(self, name):
+            return getattr(extension, name)
+
+        def density_in_rounds(self, *args):
+            result = extension.density_in_rounds(*args)
+            marched_and_evaluated.append((len(args[1]), int(result[2].sum())))
+            return result
+
+    def render(in_rounds: bool | None):
+        return render_view(trainer.field, trainer.grid, torch.from_numpy(setup.train_frames[0].transform_matrix).float(),
+                           setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance,
+                           chunk=512, in_rounds=in_rounds)
+
+    one_pass = render(False)
+    saved, fused.extension = fused.extension, lambda: Counting()
+    try:
+        views = [render(True), render(None)]
+    finally:
+        fused.extension = saved
+    assert any(evaluated < marched for marched, evaluated in marched_and_evaluated), marched_and_evaluated
+    for view in views:
+        for name in ("colour", "opacity", "depth_z", "depth_z_unnormalised"):
+            np.testing.assert_array_equal(getattr(view, name), getattr(one_pass, name), err_msg=name)
+
+
 def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     """Killed at step 60 (a checkpoint on disk), the rerun resumes and ends where an
     uninterrupted run ends: the same renders to float tolerance."""
@@ -386,23 +478,39 @@ def test_the_first_steps_march_coarser(tiny_dataset: Path):
     assert [same.train_step() for _ in range(3)] == [off.train_step() for _ in range(3)]
 
 
-@pytest.mark.parametrize("override, key", [("object=teapot", "object"), ("train.steps=0", "train.steps"),
-                                           ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split"),
-                                           ("train.adam_betas=[0.9]", "train.adam_betas"),
-                                           ("train.occupancy_threshold=1", "train.occupancy_threshold"),
-                                           ("train.surface_colour_weight=-1", "train.surface_colour_weight"),
-                                           ("train.positive_opacity_weight=-1", "train.positive_opacity_weight"),
-                                           ("train.samples_per_step=0", "train.samples_per_step"),
-                                           ("train.positive_fraction=1.5", "train.positive_fraction"),
-                                           ("train.rays_per_step=300000", "train.rays_per_step"),
-                                           ("train.lr_start_factor=0.5", "train.lr_start_factor"),
-                                           ("train.lr_start_steps=-1", "train.lr_start_steps"),
-                                           ("train.coarse_samples_per_diagonal=0", "train.coarse_samples_per_diagonal"),
-                                           ("train.coarse_march_steps=-1", "train.coarse_march_steps"),
-                                           ("train.medium_samples_per_diagonal=0", "train.medium_samples_per_diagonal"),
-                                           ("train.medium_march_steps=-1", "train.medium_march_steps"),
-                                           ("eval.test_poses=noisy", "eval.test_poses")])
+BAD_TRAINING_INPUT = [("object=teapot", "object"), ("train.steps=0", "train.steps"),
+                      ("train.n_views=99", "train.n_views"), ("eval.split=val", "eval.split"),
+                      ("train.adam_betas=[0.9]", "train.adam_betas"),
+                      ("train.occupancy_threshold=1", "train.occupancy_threshold"),
+                      ("train.surface_colour_weight=-1", "train.surface_colour_weight"),
+                      ("train.positive_opacity_weight=-1", "train.positive_opacity_weight"),
+                      ("train.samples_per_step=0", "train.samples_per_step"),
+                      ("train.positive_fraction=1.5", "train.positive_fraction"),
+                      ("train.rays_per_step=300000", "train.rays_per_step"),
+                      ("train.lr_start_factor=0.5", "train.lr_start_factor"),
+                      ("train.lr_start_steps=-1", "train.lr_start_steps"),
+                      ("train.coarse_samples_per_diagonal=0", "train.coarse_samples_per_diagonal"),
+                      ("train.coarse_march_steps=-1", "train.coarse_march_steps"),
+                      ("train.medium_samples_per_diagonal=0", "train.medium_samples_per_diagonal"),
+                      ("train.medium_march_steps=-1", "train.medium_march_steps"),
+                      ("eval.test_poses=noisy", "eval.test_poses")]
+
+
+@pytest.mark.parametrize("override, key", BAD_TRAINING_INPUT)
 def test_bad_training_input(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
+    """Each check in the stage's own function (a subprocess each would spend 5 s importing)."""
+    from objnerf.train.__main__ import train_and_evaluate
+
+    cfg = compose("train", [f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override])
+    with pytest.raises(ObjnerfError) as raised:
+        train_and_evaluate(cfg)
+    assert raised.value.where == key, str(raised.value)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("override, key", [BAD_TRAINING_INPUT[0], BAD_TRAINING_INPUT[2], BAD_TRAINING_INPUT[-1]])
+def test_bad_training_input_from_the_command_line(tiny_dataset: Path, tmp_path: Path, override: str, key: str):
+    """As a user meets it: exit 2, one last line naming the key, no run folder."""
     result = run_stage("objnerf.train", f"data={tiny_dataset}", "object=cup", f"out_dir={tmp_path / 'run'}", override)
     assert result.returncode == 2, result.stderr[-2000:]
     assert result.stderr.strip().splitlines()[-1].startswith(f"error: {key}:"), result.stderr[-2000:]

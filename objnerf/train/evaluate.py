@@ -35,7 +35,7 @@ from objnerf.dataset import Dataset, Frame, Intrinsics, SceneObject
 from objnerf.poses.metrics import aligned_pose_error_summary, pose_error_summary
 from objnerf.train.field import ObjectField
 from objnerf.train.rays import camera_directions, intersect_aabb, se3_exp, world_rays
-from objnerf.train.render import OccupancyGrid, render_rays
+from objnerf.train.render import ROUNDS_BELOW_KEPT_SHARE, OccupancyGrid, render_rays
 
 if TYPE_CHECKING:
     from objnerf.train.trainer import Trainer
@@ -51,7 +51,14 @@ class RenderedView:
 
 @torch.no_grad()
 def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intrinsics: Intrinsics,
-                step: float, max_samples: int, early_stop_transmittance: float, chunk: int = 8192) -> RenderedView:
+                step: float, max_samples: int, early_stop_transmittance: float, chunk: int = 8192,
+                in_rounds: bool | None = None) -> RenderedView:
+    """Every pixel of one view, ``chunk`` rays at a time. ``in_rounds``: whether early
+    termination evaluates in rounds (``render.terminate_early_in_rounds``: the same samples kept,
+    fewer evaluated; a trained field keeps about a third of its marched samples, and the bench's
+    cup renders its views in 30 to 40 % less time); None decides as training does, each chunk by
+    the one before: in rounds after a chunk that kept under ``ROUNDS_BELOW_KEPT_SHARE`` of its
+    marched samples."""
     device = field.aabb.device
     h, w = intrinsics.h, intrinsics.w
     v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32),
@@ -65,10 +72,14 @@ def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intr
     depth = torch.zeros(h * w, device=device)
     depth_unnormalised = torch.zeros(h * w, device=device)
     black = torch.zeros(1, 3, device=device)
+    rounds_now = bool(in_rounds)
     for start in range(0, len(hits), chunk):
         rays = hits[start:start + chunk]
         out = render_rays(field, origins[rays], directions[rays], t_near[rays], t_far[rays], grid, step,
-                          max_samples, background=black.expand(len(rays), 3), early_stop_transmittance=early_stop_transmittance)
+                          max_samples, background=black.expand(len(rays), 3), early_stop_transmittance=early_stop_transmittance,
+                          terminate_in_rounds=rounds_now)
+        if in_rounds is None:
+            rounds_now = out.n_samples < ROUNDS_BELOW_KEPT_SHARE * out.n_marched
         colour[rays] = out.colour
         opacity[rays] = out.opacity
         depth[rays] = torch.where(out.opacity > 1e-6, out.depth / out.opacity.clamp(min=1e-6), torch.zeros_like(out.depth))
@@ -179,7 +190,8 @@ def evaluate_run(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
     for n, frame in enumerate(tqdm(setup.eval_frames, desc="evaluate", unit="view", dynamic_ncols=True)):
         c2w = view_pose(cfg, frame, final_poses, train_index)
         view = render_view(trainer.field, trainer.grid, torch.from_numpy(c2w).float().to(trainer.device),
-                           setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance)
+                           setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance,
+                           in_rounds=trainer.terminate_in_rounds)  # as the last training step decided
         true_mask, true_depth = evaluation_truth(setup.dataset, frame, setup.target, cfg.eval.amodal)
         visible = io.read_instances(frame.gt_instance_path) == setup.target.id
         scores.append(score_view(view, true_mask, true_depth, io.read_rgb(frame.image_path), cfg.eval.opacity_threshold,
