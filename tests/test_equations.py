@@ -339,6 +339,91 @@ def test_adam_matches_torch_optim_bitwise(fused: bool):
              eps=1e-15, fused=fused).load_state_dict(ours.state_dict())
 
 
+def adam_float64(p, g, m, v, lr: float, betas: tuple[float, float], eps: float, step: int):
+    """One Adam step in float64 (the optimiser module's equations), as an independent reference."""
+    p, g, m, v = (t.double() for t in (p, g, m, v))
+    m = betas[0] * m + (1 - betas[0]) * g
+    v = betas[1] * v + (1 - betas[1]) * g * g
+    p = p - lr / (1 - betas[0] ** step) * m / (v.sqrt() / math.sqrt(1 - betas[1] ** step) + eps)
+    return p, m, v
+
+
+@pytest.mark.parametrize("betas", [(0.9, 0.99), (0.3, 0.999)])
+def test_adam_with_a_kept_gradient_is_torchs_fused_step_and_clears_it(betas: tuple[float, float]):
+    """``Adam(gradient_kept=...)`` (``csrc/adam.cpp``) against ``torch._fused_adam_`` and a
+    float64 step, over live blocks of odd sizes (the vector loop's remainder) and gradients of
+    which most 64-byte lines are zero: the same parameters and moments to float rounding (bit
+    for bit on AVX2, where torch's kernel rounds alike), and the gradient zero afterwards, in
+    and outside the lines that held something. A beta1 below 0.5 takes torch's other lerp."""
+    from objnerf.train import fused
+    from objnerf.train.optim import Adam
+
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    generator = torch.Generator().manual_seed(3)
+    start = torch.randn(3, 4099, generator=generator)
+    blocks = [(0, slice(0, 4099)), (1, slice(0, 1000)), (2, slice(16, 4000 + 7))]
+    kept, plain = torch.nn.Parameter(start.clone()), torch.nn.Parameter(start.clone())
+    optimisers = [Adam([kept], lr=1e-2, betas=betas, eps=1e-15, fused=True, live_blocks={kept: blocks}, gradient_kept=[kept]),
+                  Adam([plain], lr=1e-2, betas=betas, eps=1e-15, fused=True, live_blocks={plain: blocks})]
+    kept.grad = torch.zeros_like(kept)
+    for step in range(1, 4):
+        grad = torch.randn(3, 4099, generator=generator) * 1e-2
+        lines = torch.rand(3, 4099 // 16 + 1, generator=generator) < 0.4
+        grad *= lines.repeat_interleave(16, dim=1)[:, :4099]
+        grad[1, 1000:] = 0.0  # outside the blocks nothing ever arrives
+        grad[2, :16] = 0.0
+        grad[2, 4007:] = 0.0
+        state = optimisers[1].state.get(0, {"exp_avg": torch.zeros_like(start), "exp_avg_sq": torch.zeros_like(start)})
+        before = [plain.detach().clone(), state["exp_avg"].clone(), state["exp_avg_sq"].clone()]
+        kept.grad.add_(grad)  # as the fused backward adds into it
+        plain.grad = grad.clone()
+        for optimiser in optimisers:
+            optimiser.lr = 1e-2 * 0.7 ** step
+            optimiser.step()
+        assert torch.equal(kept.grad, torch.zeros_like(kept)), "the step clears the kept gradient"
+        torch.testing.assert_close(kept.detach(), plain.detach(), rtol=1e-6, atol=1e-9)
+        for key in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(optimisers[0].state[0][key], optimisers[1].state[0][key], rtol=1e-6, atol=1e-12)
+        if torch.backends.cpu.get_cpu_capability() == "AVX2":  # torch's AVX2 kernel: the same bits (csrc/adam.cpp)
+            assert torch.equal(kept, plain) and torch.equal(optimisers[0].state[0]["exp_avg_sq"], optimisers[1].state[0]["exp_avg_sq"])
+        for row, cols in ((0, slice(0, 4099)), (1, slice(0, 1000)), (2, slice(16, 4007))):
+            p, m, v = adam_float64(before[0][row, cols], grad[row, cols], before[1][row, cols], before[2][row, cols],
+                                   1e-2 * 0.7 ** step, betas, 1e-15, step)
+            np.testing.assert_allclose(kept.detach()[row, cols].double(), p, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(optimisers[0].state[0]["exp_avg"][row, cols].double(), m, rtol=1e-5, atol=1e-8)
+            np.testing.assert_allclose(optimisers[0].state[0]["exp_avg_sq"][row, cols].double(), v, rtol=1e-5, atol=1e-15)
+    assert torch.equal(kept.detach()[1, 1000:], start[1, 1000:])  # outside the blocks: untouched
+    optimisers[0].zero_grad()
+    assert kept.grad is not None, "zero_grad leaves a kept gradient in place"
+    with pytest.raises(ValueError, match="not one of the parameters"):
+        Adam([plain], lr=1e-2, betas=betas, eps=1e-15, fused=True, gradient_kept=[kept])
+    with pytest.raises(ValueError, match="fused step"):
+        Adam([plain], lr=1e-2, betas=betas, eps=1e-15, fused=False, gradient_kept=[plain])
+
+
+def test_the_fused_backward_adds_into_a_kept_gradient():
+    """``HashGridFused.keep_gradient``: the backward adds into ``tables.grad`` (bit for bit the
+    fresh gradient when it held zeros; the sum when it held something) instead of making one."""
+    from objnerf.train import fused
+    from objnerf.train.encoding import HashGridConfig
+
+    config = HashGridConfig(levels=4, log2_table_size=10, features_per_level=2, base_resolution=4, finest_resolution=64)
+    generator = torch.Generator().manual_seed(4)
+    points = torch.rand(3000, 3, generator=generator)
+    upstream = torch.randn(3000, 8, generator=generator)
+    fresh, kept = fused.HashGridFused(config), fused.HashGridFused(config)
+    with torch.no_grad():
+        kept.tables.copy_(fresh.tables)
+    (fresh(points) * upstream).sum().backward()
+    kept.keep_gradient()
+    buffer = kept.tables.grad
+    (kept(points) * upstream).sum().backward()
+    assert kept.tables.grad is buffer and torch.equal(buffer, fresh.tables.grad)
+    (kept(points) * upstream).sum().backward()
+    # the second backward's additions land on the first's sums: the same to float rounding
+    torch.testing.assert_close(buffer, 2 * fresh.tables.grad, rtol=1e-5, atol=1e-6 * float(fresh.tables.grad.abs().max()))
+
+
 def test_adam_live_blocks_change_nothing_but_the_work():
     """The fused step over a hash encoding's live blocks only (its dense levels' reachable rows)
     gives bitwise the parameters and moments of the step over every entry, for gradients from
