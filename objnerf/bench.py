@@ -208,11 +208,9 @@ def encoding_throughput(implementation: str, repeats: int) -> float:
 
 def adam_step_seconds(trainer, repeats: int) -> dict:
     """Seconds of one field optimiser step on the trained field's own tables (a fixed cost of
-    every step, whatever its batch): ``default`` as training steps them, the rows points can
-    reach (the encoding's live blocks) with the kept gradient cleared as it is read
-    (``csrc/adam.cpp``), ``every_entry`` all of them through torch's fused step, as before;
-    alternating, on copies, with one random gradient (copied in before each, untimed)."""
-    from objnerf.train import fused
+    every step, whatever its batch): ``default`` steps the rows points can reach (the encoding's
+    live blocks), ``every_entry`` all of them, as before; alternating, on copies, with one random
+    gradient."""
     from objnerf.train.optim import Adam
 
     encoding, cfg = trainer.field.encoding, trainer.cfg.train
@@ -221,14 +219,12 @@ def adam_step_seconds(trainer, repeats: int) -> dict:
     optimisers = {}
     for label in times:
         param = torch.nn.Parameter(encoding.tables.detach().clone())
-        default = label == "default"
-        kept = [param] if default and fused.available() else None  # as the trainer does with the fused kernels
-        blocks = {param: encoding.live_blocks()} if default else None
+        blocks = {param: encoding.live_blocks()} if label == "default" else None
         optimisers[label] = (param, Adam([param], lr=cfg.lr, betas=tuple(cfg.adam_betas), eps=cfg.adam_eps, fused=True,
-                                         live_blocks=blocks, gradient_kept=kept))
+                                         live_blocks=blocks))
     for _ in range(repeats + 1):  # the first allocates the moments
         for label, (param, optimiser) in optimisers.items():
-            param.grad = gradient.clone()
+            param.grad = gradient
             start = time.perf_counter()
             optimiser.step()
             times[label].append(time.perf_counter() - start)

@@ -403,33 +403,6 @@ def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Pat
             np.testing.assert_array_equal(getattr(view, name), getattr(one_pass, name), err_msg=name)
 
 
-def test_training_with_the_kept_table_gradient_is_training_without(cup_close: Path, tmp_path: Path):
-    """The trainer keeps the tables' gradient between steps (``HashGridFused.keep_gradient``,
-    cleared by ``Adam(gradient_kept=...)``): all zero after every step, and the same field as a
-    trainer that allocates it every step and steps it with torch's fused Adam (bit for bit where
-    torch runs its AVX2 kernel; to float rounding elsewhere)."""
-    from objnerf.train.optim import Adam
-    from objnerf.train.trainer import Trainer, prepare
-
-    cfg = compose("train", [f"data={cup_close}", "object=cup", f"out_dir={tmp_path / 'run'}", *SMALL_TRAIN])
-    setup = prepare(cfg)
-    kept, fresh = Trainer(cfg, setup, torch.device("cpu")), Trainer(cfg, setup, torch.device("cpu"))
-    assert kept.field.encoding.gradient_kept and kept.field_optimizer.gradient_kept == {0}
-    encoding = fresh.field.encoding
-    encoding.gradient_kept, encoding.tables.grad = False, None
-    fresh.field_optimizer = Adam(fresh.field.parameters(), lr=cfg.train.lr, fused=True, betas=tuple(cfg.train.adam_betas),
-                                 eps=cfg.train.adam_eps, live_blocks={encoding.tables: encoding.live_blocks()})
-    buffer = kept.field.encoding.tables.grad
-    for _ in range(12):
-        kept.train_step()
-        fresh.train_step()
-        assert kept.field.encoding.tables.grad is buffer and not buffer.any()
-    if torch.backends.cpu.get_cpu_capability() == "AVX2":
-        assert torch.equal(kept.field.encoding.tables, fresh.field.encoding.tables)
-    torch.testing.assert_close(kept.field.encoding.tables, fresh.field.encoding.tables, rtol=1e-4, atol=1e-6)
-    assert not torch.equal(kept.field.encoding.tables, Trainer(cfg, setup, torch.device("cpu")).field.encoding.tables)
-
-
 def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     """Killed at step 60 (a checkpoint on disk), the rerun resumes and ends where an
     uninterrupted run ends: the same renders to float tolerance."""

@@ -1,8 +1,7 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
 (``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them)
 or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
-termination's density pass in rounds (``csrc/termination.cpp``), the hash tables' Adam step
-that clears their kept gradient (``csrc/adam.cpp``) and the surface metrics'
+termination's density pass in rounds (``csrc/termination.cpp``) and the surface metrics'
 point-to-mesh distance (``csrc/distance.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
 (``make`` builds them at install time; a missing build is compiled on first use, about a
 minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
@@ -32,8 +31,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "subnormals.cpp", "adam.cpp",
-                                                                   "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "subnormals.cpp", "module.cpp")]
 HEADERS = [Path(__file__).resolve().parent / "csrc" / "mlp_common.h"]  # in the build key, not compiled alone
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
@@ -115,10 +113,10 @@ class Precomputed:
 
 class _HashGridFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points, tables, resolutions, dense, precomputed, kept_gradient):
+    def forward(ctx, points, tables, resolutions, dense, precomputed):
         points = points.contiguous()
         ctx.save_for_backward(points, tables)
-        ctx.resolutions, ctx.dense, ctx.kept_gradient = resolutions, dense, kept_gradient
+        ctx.resolutions, ctx.dense = resolutions, dense
         if precomputed is not None:
             return precomputed.features
         return extension().forward(points, tables, resolutions, dense)
@@ -126,12 +124,9 @@ class _HashGridFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         points, tables = ctx.saved_tensors
-        kept = ctx.kept_gradient
-        into = {} if kept is None else {"accumulate_into": kept}
         grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
-                                                        ctx.needs_input_grad[0], **into)
-        # a kept gradient is the tables' .grad itself, added into already: autograd adds nothing
-        return (grad_points if ctx.needs_input_grad[0] else None), (None if kept is not None else grad_tables), None, None, None, None
+                                                        ctx.needs_input_grad[0])
+        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None, None
 
 
 class HashGridFused(HashGridReference):
@@ -141,16 +136,6 @@ class HashGridFused(HashGridReference):
         super().__init__(config)
         self.dense = [config.level_is_dense(r) for r in self.resolutions]
         self.enabled = True  # False: compute with the reference (the bench compares both on one field)
-        self.gradient_kept = False
-
-    def keep_gradient(self) -> None:
-        """Keep the tables' gradient between steps: ``tables.grad`` becomes a zero tensor that
-        the fused backward adds into, and that an optimiser built with ``gradient_kept`` (the
-        fused Adam of ``objnerf/train/optim.py``) clears as it reads it. Saves zeroing 67 MB a
-        step (``csrc/adam.cpp``). Anything else that steps or zeroes ``tables`` must clear it the same
-        way: ``zero_grad(set_to_none=True)`` would only make the next backward allocate it anew."""
-        self.tables.grad = torch.zeros_like(self.tables)
-        self.gradient_kept = True
 
     def forward(self, points: torch.Tensor, precomputed: Precomputed | None = None) -> torch.Tensor:
         """``precomputed``: this encoding's output at ``points``, made earlier without grad."""
@@ -158,9 +143,7 @@ class HashGridFused(HashGridReference):
             return super().forward(points)
         if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
             raise ValueError("precomputed features do not match the points")
-        grad = self.tables.grad if self.gradient_kept else None
-        kept = grad if grad is not None and grad.is_contiguous() and grad.dtype == torch.float32 else None
-        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed, kept)
+        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed)
 
 
 def build() -> None:

@@ -26,13 +26,6 @@ those. The values outside never change anyway: with ``g = m = v = 0`` the step i
 ``p - lr * 0 / (0 + eps) = p``. The hash encoding's dense coarse levels use 0.33 M of their
 2.6 M table entries, so the bench's tables step over 6.1 M entries, not 8.4 M (bitwise the same
 result, ``tests/test_equations.py``).
-
-``gradient_kept`` (fused only; CPU float32, the fused kernels built) names parameters whose
-gradient tensor stays allocated between steps (the hash tables':
-``HashGridFused.keep_gradient``): their step is ``csrc/adam.cpp``'s, torch's fused arithmetic
-that also writes zeros back to the gradient as it reads it, and ``zero_grad`` leaves their
-gradient where it is. The backward then adds into a zeroed tensor instead of allocating and
-zeroing 67 MB every step.
 """
 
 from __future__ import annotations
@@ -42,18 +35,10 @@ import torch
 
 class Adam:
     def __init__(self, params, lr: float, betas: tuple[float, float], eps: float, fused: bool,
-                 live_blocks: dict[torch.Tensor, list[tuple]] | None = None, gradient_kept: list[torch.Tensor] | None = None):
+                 live_blocks: dict[torch.Tensor, list[tuple]] | None = None):
         self.params = list(params)
         if not self.params:
             raise ValueError("Adam: no parameters to optimise")
-        self.gradient_kept: set[int] = set()  # parameter indices
-        for param in gradient_kept or []:
-            index = next((i for i, p in enumerate(self.params) if p is param), None)
-            if index is None:
-                raise ValueError("Adam: gradient_kept names a tensor that is not one of the parameters")
-            if not fused or param.device.type != "cpu" or param.dtype != torch.float32:
-                raise ValueError("Adam: gradient_kept needs the fused step on float32 CPU tensors")
-            self.gradient_kept.add(index)
         self.live_blocks: dict[int, list[tuple]] = {}  # parameter index -> its blocks
         for param, blocks in (live_blocks or {}).items():
             if not fused:
@@ -68,10 +53,8 @@ class Adam:
         self.state: dict[int, dict[str, torch.Tensor]] = {}  # parameter index -> step, exp_avg, exp_avg_sq
 
     def zero_grad(self) -> None:
-        """Gradients to None, except the kept ones, which the last step cleared."""
-        for index, p in enumerate(self.params):
-            if index not in self.gradient_kept:
-                p.grad = None
+        for p in self.params:
+            p.grad = None
 
     def _state(self, index: int) -> dict[str, torch.Tensor]:
         if index not in self.state:
@@ -98,32 +81,18 @@ class Adam:
         torch._foreach_add_([s["step"] for s in states], 1)
         # the kernel only reads the step counts, so a parameter's blocks can share its count
         params, grads, exp_avgs, exp_avg_sqs, steps = [], [], [], [], []
-        cleared_after: list[torch.Tensor] = []  # kept gradients' values torch's kernel steps
-        beta1, beta2 = self.betas
         for index, state in zip(indices, states):
             p = self.params[index]
-            blocks = self.live_blocks.get(index, [(...,)])
-            views = [(p[b], p.grad[b], state["exp_avg"][b], state["exp_avg_sq"][b]) for b in blocks]
-            if index in self.gradient_kept:
-                from objnerf.train import fused
-
-                fused.extension().adam_clearing_gradient(*map(list, zip(*views)), lr=self.lr, beta1=beta1, beta2=beta2,
-                                                         eps=self.eps, step=float(state["step"]))
-                # the last n % 8 values of each block: torch's kernel, whose scalar loop rounds them
-                views = [tuple(t.view(-1)[t.numel() - t.numel() % 8:] for t in view) for view in views if view[0].numel() % 8]
-                cleared_after.extend(view[1] for view in views)
-            for param_view, grad_view, exp_avg, exp_avg_sq in views:
-                params.append(param_view)
-                grads.append(grad_view)
-                exp_avgs.append(exp_avg)
-                exp_avg_sqs.append(exp_avg_sq)
+            for block in self.live_blocks.get(index, [(...,)]):
+                params.append(p[block])
+                grads.append(p.grad[block])
+                exp_avgs.append(state["exp_avg"][block])
+                exp_avg_sqs.append(state["exp_avg_sq"][block])
                 steps.append(state["step"])
-        if params:
-            torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=self.lr,
-                               beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, maximize=False,
-                               grad_scale=None, found_inf=None)
-        for grad in cleared_after:
-            grad.zero_()
+        beta1, beta2 = self.betas
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=self.lr,
+                           beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, maximize=False,
+                           grad_scale=None, found_inf=None)
 
     def _single_step(self, param: torch.Tensor, state: dict[str, torch.Tensor]) -> None:
         beta1, beta2 = self.betas

@@ -174,14 +174,9 @@ class Trainer:
         # fused Adam: one pass over the table entries instead of several (6x faster here), and
         # only over those points can reach (the dense levels' unused rows never change)
         encoding = self.field.encoding
-        # with the fused kernels the tables' gradient is kept between steps and cleared by the
-        # optimiser as it reads it, not allocated and zeroed anew every step (csrc/adam.cpp)
-        kept = [encoding.tables] if device.type == "cpu" and getattr(encoding, "enabled", False) else []
-        if kept:
-            encoding.keep_gradient()
         self.field_optimizer = Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
                                     betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps,
-                                    live_blocks={encoding.tables: encoding.live_blocks()}, gradient_kept=kept)
+                                    live_blocks={encoding.tables: encoding.live_blocks()})
         self.pose_optimizer = Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start, fused=False,
                                    betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
         self.pool = setup.pool.to(device)

@@ -24,7 +24,6 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
-#include <optional>
 #include <string>
 #include <vector>
 #if defined(__AVX512F__) || defined(__AVX2__)
@@ -552,15 +551,14 @@ void backward_level_f2_avx2(const float* x, const float* upstream, float* level_
 // g_level_major: the upstream gradient as L x N x F.
 template <int F>
 void backward_impl(const float* x, const float* g_level_major, const float* table, float* grad_table, float* grad_points_by_level,
-                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime, bool vectorised,
-                   bool accumulate) {
+                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime, bool vectorised) {
   const int64_t f = F > 0 ? F : f_runtime;
   const int64_t n_levels = static_cast<int64_t>(levels.size());
   const uint32_t mask = static_cast<uint32_t>(table_size - 1);
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < n_levels; ++l) {
     float* level_grad = grad_table + l * table_size * f;
-    if (!accumulate) std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
+    std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
     const float* level_table = table + l * table_size * f;
     const float* upstream_level = g_level_major + l * n * f;
     float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
@@ -638,12 +636,10 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
   return rows;
 }
 
-// Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad. With
-// accumulate_into (a tensor shaped as tables), the tables' gradient is added into it and it is
-// returned: no fresh 67 MB tensor to zero every step (csrc/adam.cpp clears it as it reads it).
+// Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             bool want_point_grad, bool vectorised, std::optional<torch::Tensor> accumulate_into) {
+                                             bool want_point_grad, bool vectorised) {
   check_inputs(points, tables, resolutions.size());
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
@@ -653,19 +649,15 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   // N x L x F -> L x N x F, one contiguous stream per level
   auto level_major = torch::empty({n_levels, n, f}, grad_out.options());
   rows_to_level_major(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f);
-  const bool accumulate = accumulate_into.has_value();
-  if (accumulate)
-    TORCH_CHECK(accumulate_into->sizes() == tables.sizes() && accumulate_into->scalar_type() == torch::kFloat32 &&
-                    accumulate_into->is_contiguous(), "accumulate_into must be a contiguous float32 tensor shaped as the tables");
-  auto grad_tables = accumulate ? *accumulate_into : torch::empty_like(tables);
+  auto grad_tables = torch::empty_like(tables);
   auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
   if (f == 2) {
     backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f, vectorised, accumulate);
+                     gpl, n, levels, table_size, f, vectorised);
   } else {
     backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f, vectorised, accumulate);
+                     gpl, n, levels, table_size, f, vectorised);
   }
   return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
 }

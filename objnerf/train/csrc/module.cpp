@@ -1,6 +1,5 @@
 // The Python module of the fused CPU kernels (objnerf/train/fused.py builds it).
 #include <torch/extension.h>
-#include <optional>
 #include <string>
 #include <vector>
 
@@ -9,10 +8,7 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
 std::string hashgrid_vector_isa();
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             bool want_point_grad, bool vectorised, std::optional<torch::Tensor> accumulate_into);
-void adam_clearing_gradient(std::vector<torch::Tensor> params, std::vector<torch::Tensor> grads,
-                            std::vector<torch::Tensor> exp_avgs, std::vector<torch::Tensor> exp_avg_sqs, double lr,
-                            double beta1, double beta2, double eps, double step);
+                                             bool want_point_grad, bool vectorised);
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution);
@@ -36,11 +32,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("vectorised") = true);
   m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
         py::arg("grad_out"), py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
-        py::arg("want_point_grad"), py::arg("vectorised") = true, py::arg("accumulate_into") = py::none());
-  m.def("adam_clearing_gradient", &adam_clearing_gradient,
-        "torch._fused_adam_'s float32 step over blocks, writing zeros back to the gradient lines it read non-zero",
-        py::arg("params"), py::arg("grads"), py::arg("exp_avgs"), py::arg("exp_avg_sqs"), py::arg("lr"), py::arg("beta1"),
-        py::arg("beta2"), py::arg("eps"), py::arg("step"));
+        py::arg("want_point_grad"), py::arg("vectorised") = true);
   m.def("vector_isa", &hashgrid_vector_isa, "the hash grid's vector paths compiled in: 'avx512', 'avx2' or '' (none)");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
   m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
