@@ -161,22 +161,12 @@ def test_ray_regions_in_a_hand_built_two_object_scene():
     assert regions.tolist() == [POSITIVE, MASKED, NEGATIVE, NEGATIVE, NEGATIVE, MISSES]
 
 
-def look_at(eye: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Camera-to-world (OpenGL: -z forward) of a camera at ``eye`` looking at ``centre``."""
-    back = (eye - centre) / np.linalg.norm(eye - centre)
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([right, np.cross(back, right), back], axis=1)
-    c2w[:3, 3] = eye
-    return c2w
-
-
 def test_pixel_regions_match_casting_every_pixel():
     """The pool's regions, cast only in the box's window of pixels, against every pixel's ray:
     cameras far and near, the box at the image's edge, half behind the camera, behind it, and a
     camera inside it; three other boxes, one in front of the target's."""
     from objnerf.dataset import Intrinsics, SceneObject
+    from objnerf.geometry import look_at
     from objnerf.train.data import box_window, pixel_regions
 
     intr = Intrinsics(fl_x=90.0, fl_y=80.0, cx=61.0, cy=44.5, w=120, h=90)
@@ -360,6 +350,22 @@ def test_the_papers_unnormalised_depth_is_the_normalised_one_times_opacity(cup_c
     np.testing.assert_allclose(view.depth_z_unnormalised[seen], (view.depth_z * view.opacity)[seen], rtol=1e-4, atol=1e-6)
 
 
+class CountingRounds:
+    """The fused extension, recording (marched, evaluated) samples of each early-termination
+    pass in rounds (``density_in_rounds``)."""
+
+    def __init__(self, extension):
+        self.extension, self.calls = extension, []
+
+    def __getattr__(self, name):
+        return getattr(self.extension, name)
+
+    def density_in_rounds(self, *args):
+        result = self.extension.density_in_rounds(*args)
+        self.calls.append((len(args[1]), int(result[2].sum())))
+        return result
+
+
 def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Path, tmp_path: Path):
     """Evaluation's renders in rounds (``render_view(in_rounds=True)``, what a trained field's
     evaluation uses), chunk by chunk as training decides (None), and in one pass: the same
@@ -374,30 +380,19 @@ def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Pat
     for _ in range(60):
         trainer.train_step()
     assert trainer.field.rounds_here(torch.zeros(1)), "the fused kernels build here, with a fused density MLP"
-    marched_and_evaluated = []
-    extension = fused.extension()
-
-    class Counting:  # the extension, counting what the rounds evaluate
-        def __getattr__(self, name):
-            return getattr(extension, name)
-
-        def density_in_rounds(self, *args):
-            result = extension.density_in_rounds(*args)
-            marched_and_evaluated.append((len(args[1]), int(result[2].sum())))
-            return result
-
+    counting = CountingRounds(fused.extension())
     def render(in_rounds: bool | None):
         return render_view(trainer.field, trainer.grid, torch.from_numpy(setup.train_frames[0].transform_matrix).float(),
                            setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance,
                            chunk=512, in_rounds=in_rounds)
 
     one_pass = render(False)
-    saved, fused.extension = fused.extension, lambda: Counting()
+    saved, fused.extension = fused.extension, lambda: counting
     try:
         views = [render(True), render(None)]
     finally:
         fused.extension = saved
-    assert any(evaluated < marched for marched, evaluated in marched_and_evaluated), marched_and_evaluated
+    assert any(evaluated < marched for marched, evaluated in counting.calls), counting.calls
     for view in views:
         for name in ("colour", "opacity", "depth_z", "depth_z_unnormalised"):
             np.testing.assert_array_equal(getattr(view, name), getattr(one_pass, name), err_msg=name)
@@ -858,21 +853,11 @@ def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
     # 1e-2 within its first 32 of up to 120 samples
     samples = render.RaySamples(ray_indices, t_starts.float(), t_starts.float() + 0.2, n_rays)
 
-    evaluated = []
-    original = fused.extension().density_in_rounds
-
-    class Counting:  # the extension, counting what the rounds evaluate
-        def __getattr__(self, name):
-            return getattr(fused.extension.__wrapped__(), name)
-
-        def density_in_rounds(self, *args):
-            result = original(*args)
-            evaluated.append(int(result[2].sum()))
-            return result
+    counting = CountingRounds(fused.extension())
 
     for min_transmittance, some_dropped in ((1e-2, True), (1e-30, False)):
         kept, density_pass = render.terminate_early(field, samples, origins, directions, min_transmittance)
-        saved, fused.extension = fused.extension, lambda: Counting()
+        saved, fused.extension = fused.extension, lambda: counting
         try:
             in_rounds, rounds_pass = render.terminate_early(field, samples, origins, directions, min_transmittance,
                                                             in_rounds=True)
@@ -883,7 +868,7 @@ def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
         assert torch.equal(rounds_pass.density_net.output, density_pass.density_net.output)
         assert (len(kept.ray_indices) < len(ray_indices)) == some_dropped, (len(kept.ray_indices), len(ray_indices))
         if some_dropped:
-            assert len(kept.ray_indices) <= evaluated[-1] < len(ray_indices)
+            assert len(kept.ray_indices) <= counting.calls[-1][1] < len(ray_indices)
         else:
             assert in_rounds is samples
 
