@@ -20,8 +20,8 @@ from objnerf.errors import ObjnerfError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 from objnerf.train.rays import (MASKED, MISSES, NEGATIVE, POSITIVE, assign_regions, camera_directions, hat, intersect_aabb,
                                 se3_exp, world_rays)
-from objnerf.train.render import (OccupancyGrid, compositing_weights, exclusive_sum_by_ray, march_rays,
-                                   march_rays_reference, march_steps)
+from objnerf.train.render import (OccupancyGrid, RaySamples, composite, composite_reference, compositing_weights,
+                                   exclusive_sum_by_ray, march_rays, march_rays_reference, march_steps)
 from tests.conftest import REPO, SMALL_TRAIN, render_once, run_stage
 
 
@@ -62,6 +62,78 @@ def test_packed_transmittance_in_float32_against_a_per_ray_float64_loop():
         expected[offset:offset + m] = np.concatenate([[0.0], np.cumsum(optical[offset:offset + m])[:-1]]) if m else []
         offset += m
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-6, atol=1e-6)
+
+
+def packed_batch(seed: int, n_rays: int = 3000) -> tuple[torch.Tensor, torch.Tensor, RaySamples]:
+    """Random packed samples (float64) as training makes them: rays without samples, rays of one,
+    rays up to 60; densities from none to opaque (exp(20) over a step of a few mm)."""
+    generator = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, 61, (n_rays,), generator=generator)
+    counts[torch.rand(n_rays, generator=generator) < 0.2] = 0
+    counts[torch.rand(n_rays, generator=generator) < 0.05] = 1
+    ray_indices = torch.repeat_interleave(torch.arange(n_rays), counts)
+    n = len(ray_indices)
+    sigmas = torch.exp(torch.randn(n, generator=generator, dtype=torch.float64) * 4)
+    sigmas[torch.rand(n, generator=generator) < 0.1] = 0.0
+    sigmas[torch.rand(n, generator=generator) < 0.01] = math.exp(20.0)
+    colours = torch.rand(n, 3, generator=generator, dtype=torch.float64)
+    t_starts = torch.rand(n, generator=generator, dtype=torch.float64) + 0.3
+    deltas = torch.full((n,), 0.004, dtype=torch.float64) * (0.5 + torch.rand(n, generator=generator, dtype=torch.float64))
+    return sigmas, colours, RaySamples(ray_indices, t_starts, t_starts + deltas, n_rays)
+
+
+def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
+    return float((got.double() - expected).norm() / expected.norm())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fused_compositing_matches_the_reference_in_float32_and_float64(seed: int):
+    """``csrc/compositing.cpp`` against :func:`composite_reference`: its five outputs and the
+    gradients of a loss through all of them, within 1e-5 relative of the reference in float32
+    (what it replaces) and as close to the reference in float64 (the definition) as that is;
+    value by value too, so a ray leaking into the next would show."""
+    from objnerf.train import fused
+
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    sigmas64, colours64, samples64 = packed_batch(seed)
+    samples32 = RaySamples(samples64.ray_indices, samples64.t_starts.float(), samples64.t_ends.float(), samples64.n_rays)
+    upstream = [torch.randn(shape, generator=torch.Generator().manual_seed(seed + 10), dtype=torch.float64)
+                for shape in ((samples64.n_rays, 3), (samples64.n_rays,), (samples64.n_rays,), (samples64.n_rays,), (samples64.n_rays, 3))]
+
+    def run(compose, sigmas, colours, samples):
+        sigmas, colours = sigmas.clone().requires_grad_(), colours.clone().requires_grad_()
+        outputs = compose(sigmas, colours, samples)
+        sum((out.double() * g).sum() for out, g in zip(outputs, upstream)).backward()
+        return [out.detach() for out in outputs] + [sigmas.grad, colours.grad]
+
+    expected = run(composite_reference, sigmas64, colours64, samples64)
+    plain32 = run(composite_reference, sigmas64.float(), colours64.float(), samples32)
+    got = run(lambda s, c, x: composite(s, c, x, use_fused=True), sigmas64.float(), colours64.float(), samples32)
+    names = ["colour", "opacity", "depth", "final", "surface", "sigma gradient", "colour gradient"]
+    for name, g, e, p in zip(names, got, expected, plain32):
+        assert g.dtype == torch.float32
+        assert relative_error(g, p.double()) < 1e-5, name
+        # and each value, to 1e-5 of the tensor's largest
+        assert torch.allclose(g, p, rtol=1e-4, atol=1e-5 * float(p.abs().max())), name
+        # against float64, as close as float32 arithmetic allows: the surface colour of a ray of
+        # opacity 1e-8 is 1 - exp(-tau) rounded, in both (3e-4 relative over the batch)
+        assert relative_error(g, e) <= 1.1 * relative_error(p, e) + 1e-7, name
+    empty = samples32.ray_indices.bincount(minlength=samples32.n_rays) == 0
+    assert bool(empty.any()) and torch.equal(got[3][empty], torch.ones(int(empty.sum())))  # nothing in the way
+
+
+def test_fused_compositing_checks_its_inputs():
+    from objnerf.train import fused
+
+    ext = fused.extension()
+    sigmas, colours, t = torch.ones(3), torch.ones(3, 3), torch.ones(3)
+    ext.composite_forward(sigmas, colours, t, t, torch.tensor([0, 0, 2]), 3)
+    with pytest.raises(RuntimeError, match="non-decreasing"):
+        ext.composite_forward(sigmas, colours, t, t, torch.tensor([0, 2, 1]), 3)
+    with pytest.raises(RuntimeError, match="out of range"):
+        ext.composite_forward(sigmas, colours, t, t, torch.tensor([0, 1, 3]), 3)
+    with pytest.raises(RuntimeError, match="S x 3"):
+        ext.composite_forward(sigmas, torch.ones(3, 2), t, t, torch.tensor([0, 1, 2]), 3)
 
 
 @pytest.mark.parametrize("warm, jitter", [(True, True), (True, False), (False, True)])

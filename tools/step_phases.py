@@ -3,9 +3,10 @@
 ``python tools/step_phases.py DATASET OBJECT STATE [STEPS]``: loads the trainer state STATE
 (``tools/profile_step.py DATASET OBJECT 2000 STATE`` saves one), takes 10 steps to settle, then
 times STEPS more (default 60) with a clock around each phase of a step: marching, the no-grad
-early-termination pass (its C++ rounds alone beside it), the field's forward pass, the loss,
-the backward pass, the optimiser step and the occupancy grid's refreshes; "other" is the rest of
-the step (drawing and casting the rays, compositing, gathering their pixels, bookkeeping).
+early-termination pass (its C++ rounds alone beside it), the field's forward pass,
+compositing (its forward; its backward is in the backward pass's), the loss, the backward pass,
+the optimiser step and the occupancy grid's refreshes; "other" is the rest of the step (drawing
+and casting the rays, gathering their pixels, bookkeeping).
 Milliseconds a step, and the median samples a step marched, evaluated by the rounds and kept.
 The default config, on every core (``train.threads: 0``).
 
@@ -72,6 +73,7 @@ def main(data: str, obj: str, state: str, steps: int) -> None:
     timed(render, "march_rays", "march", lambda args, out: len(out.ray_indices))
     timed(render, "terminate_early", "early termination")
     timed(ObjectField, "__call__", "field forward")
+    timed(render, "composite", "compositing")
     timed(losses, "total_loss", "loss")
     timed(torch.Tensor, "backward", "backward")
     timed(optim.Adam, "step", "optimiser step")
@@ -89,7 +91,7 @@ def main(data: str, obj: str, state: str, steps: int) -> None:
           f"(medians): {statistics.median(counts['march']):.0f} marched, "
           f"{statistics.median(counts['evaluated']) if counts['evaluated'] else 0:.0f} evaluated in rounds, "
           f"{statistics.median(kept):.0f} kept")
-    for label in ("march", "early termination", "  its C++ rounds", "field forward", "loss", "backward",
+    for label in ("march", "early termination", "  its C++ rounds", "field forward", "compositing", "loss", "backward",
                   "optimiser step", "grid refresh"):
         print(f"  {label:20s} {1000 * seconds[label] / steps:6.2f} ms")
     phases = sum(v for k, v in seconds.items() if not k.startswith(" "))

@@ -1,7 +1,8 @@
 """The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
 (``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them)
 or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
-termination's density pass in rounds (``csrc/termination.cpp``) and the surface metrics'
+termination's density pass in rounds (``csrc/termination.cpp``), volume compositing
+(``csrc/compositing.cpp``) and the surface metrics'
 point-to-mesh distance (``csrc/distance.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
 (``make`` builds them at install time; a missing build is compiled on first use, about a
 minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
@@ -31,7 +32,7 @@ import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
-SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "subnormals.cpp", "module.cpp")]
+SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "compositing.cpp", "subnormals.cpp", "module.cpp")]
 HEADERS = [Path(__file__).resolve().parent / "csrc" / "mlp_common.h"]  # in the build key, not compiled alone
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
@@ -144,6 +145,30 @@ class HashGridFused(HashGridReference):
         if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
             raise ValueError("precomputed features do not match the points")
         return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed)
+
+
+class _CompositingFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigmas, colours, deltas, t_mid, ray_indices, n_rays):
+        sigmas, colours, deltas, t_mid, ray_indices = (x.contiguous() for x in (sigmas, colours, deltas, t_mid, ray_indices))
+        colour, opacity, depth, final, surface, weights = extension().composite_forward(sigmas, colours, deltas, t_mid,
+                                                                                         ray_indices, n_rays)
+        ctx.save_for_backward(sigmas, colours, deltas, t_mid, ray_indices, weights, opacity, final)
+        return colour, opacity, depth, final, surface
+
+    @staticmethod
+    def backward(ctx, grad_colour, grad_opacity, grad_depth, grad_final, grad_surface):
+        grads = [g.contiguous() for g in (grad_colour, grad_opacity, grad_depth, grad_final, grad_surface)]
+        grad_sigmas, grad_colours = extension().composite_backward(*grads, *ctx.saved_tensors)
+        return grad_sigmas, grad_colours, None, None, None, None
+
+
+def composite(sigmas: torch.Tensor, colours: torch.Tensor, deltas: torch.Tensor, t_mid: torch.Tensor,
+              ray_indices: torch.Tensor, n_rays: int) -> tuple[torch.Tensor, ...]:
+    """:func:`objnerf.train.render.composite_reference` in one C++ pass a ray
+    (``csrc/compositing.cpp``), forward and backward; the gradient reaches ``sigmas`` and
+    ``colours`` only (the sample positions along the rays are not learnt)."""
+    return _CompositingFunction.apply(sigmas, colours, deltas, t_mid, ray_indices, n_rays)
 
 
 def build() -> None:

@@ -11,7 +11,8 @@ jitter in [0, 1) while training, 0.5 otherwise), keeps those with ``t_k < t_far`
 cells, and, after a no-grad density pass (early termination), drops those after the ray's
 transmittance fell under ``train.early_stop_transmittance``. The fused C++ marcher
 (``csrc/marching.cpp``) does this on the CPU; :func:`march_rays_reference` is the plain PyTorch
-definition it is tested against, and the path on CUDA.
+definition it is tested against, and the path on CUDA. Compositing likewise:
+``csrc/compositing.cpp`` on the CPU, :func:`composite_reference` the definition.
 """
 
 from __future__ import annotations
@@ -97,6 +98,37 @@ def compositing_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices:
     transmittance = torch.exp(-exclusive_sum_by_ray(optical, ray_indices, n_rays))
     weights = transmittance * (1.0 - torch.exp(-optical))
     return weights, torch.exp(-sum_by_ray(optical, ray_indices, n_rays))
+
+
+def composite_reference(sigmas: torch.Tensor, colours: torch.Tensor, samples: RaySamples) -> tuple[torch.Tensor, ...]:
+    """``(sum w_i c_i, O = sum w_i, sum w_i t_i, T_N, sum (w_i / O) c_i)`` per ray, the weights
+    of :func:`compositing_weights`; in the last, the surface colour, the weights are held fixed
+    (and ``O`` clamped at 1e-6), so its gradient reaches the colours only.
+
+    >>> samples = RaySamples(torch.tensor([0, 0]), torch.tensor([1.0, 2.0]), torch.tensor([2.0, 3.0]), 2)
+    >>> colour, opacity, depth, final, surface = composite_reference(torch.tensor([0.0, 1e9]),
+    ...                                                              torch.tensor([[1.0, 0, 0], [0, 1.0, 0]]), samples)
+    >>> colour.tolist(), opacity.tolist(), depth.tolist(), final.tolist()  # the opaque second sample
+    ([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], [1.0, 0.0], [2.5, 0.0], [0.0, 1.0])
+    """
+    ray_indices, n_rays = samples.ray_indices, samples.n_rays
+    weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
+    opacity = sum_by_ray(weights, ray_indices, n_rays)
+    fixed = weights.detach() / opacity.detach().clamp(min=1e-6).index_select(0, ray_indices)
+    return (sum_by_ray(weights[:, None] * colours, ray_indices, n_rays), opacity,
+            sum_by_ray(weights * samples.t_mid, ray_indices, n_rays), final,
+            sum_by_ray(fixed[:, None] * colours, ray_indices, n_rays))
+
+
+def composite(sigmas: torch.Tensor, colours: torch.Tensor, samples: RaySamples,
+              use_fused: bool = True) -> tuple[torch.Tensor, ...]:
+    """:func:`composite_reference`, by the fused kernel (``csrc/compositing.cpp``, the same
+    equations in one loop a ray) if ``use_fused`` and it applies: CPU float32, built, and no
+    gradient wanted for the samples' distances (they come from the marcher, so none is)."""
+    if (not use_fused or sigmas.device.type != "cpu" or sigmas.dtype != torch.float32 or colours.dtype != torch.float32
+            or samples.t_starts.requires_grad or samples.t_ends.requires_grad or not fused.available()):
+        return composite_reference(sigmas, colours, samples)
+    return fused.composite(sigmas, colours, samples.deltas, samples.t_mid, samples.ray_indices, samples.n_rays)
 
 
 class OccupancyGrid(nn.Module):
@@ -296,17 +328,13 @@ def render_rays(field: ObjectField, origins: torch.Tensor, directions: torch.Ten
     if early_stop_transmittance > 0:
         samples, density_pass = terminate_early(field, samples, origins, directions, early_stop_transmittance,
                                                 in_rounds=terminate_in_rounds)
-    n_rays, ray_indices = len(origins), samples.ray_indices
+    ray_indices = samples.ray_indices
     if len(ray_indices):
         sigmas, colours = field(samples.positions(origins, directions), directions, reuse=density_pass,
                                 ray_indices=ray_indices)
     else:  # every candidate sample lay in empty cells
         sigmas, colours = origins.new_zeros(0), origins.new_zeros(0, 3)
-    weights, final = compositing_weights(sigmas, samples.deltas, ray_indices, n_rays)
-    colour = sum_by_ray(weights[:, None] * colours, ray_indices, n_rays) + final[:, None] * background
-    opacity = sum_by_ray(weights, ray_indices, n_rays)
-    fixed = weights.detach() / opacity.detach().clamp(min=1e-6).index_select(0, ray_indices)
-    surface_colour = sum_by_ray(fixed[:, None] * colours, ray_indices, n_rays)
-    return RenderedRays(colour=colour, surface_colour=surface_colour, opacity=opacity,
-                        depth=sum_by_ray(weights * samples.t_mid, ray_indices, n_rays),
-                        final_transmittance=final, n_samples=len(ray_indices), n_marched=n_marched)
+    accumulated, opacity, depth, final, surface_colour = composite(sigmas, colours, samples, use_fused=field.fused)
+    return RenderedRays(colour=accumulated + final[:, None] * background, surface_colour=surface_colour,
+                        opacity=opacity, depth=depth, final_transmittance=final, n_samples=len(ray_indices),
+                        n_marched=n_marched)

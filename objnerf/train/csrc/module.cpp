@@ -19,6 +19,13 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round,
                                              std::string float32_kernel);
+std::vector<torch::Tensor> composite_forward(torch::Tensor sigmas, torch::Tensor colours, torch::Tensor deltas,
+                                             torch::Tensor t_mid, torch::Tensor ray_indices, int64_t n_rays);
+std::vector<torch::Tensor> composite_backward(torch::Tensor grad_colour, torch::Tensor grad_opacity, torch::Tensor grad_depth,
+                                              torch::Tensor grad_final, torch::Tensor grad_surface, torch::Tensor sigmas,
+                                              torch::Tensor colours, torch::Tensor deltas, torch::Tensor t_mid,
+                                              torch::Tensor ray_indices, torch::Tensor weights, torch::Tensor opacity,
+                                              torch::Tensor final_transmittance);
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
 std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
                                         bool want_input_grad);
@@ -51,5 +58,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP): [features, outputs, evaluated]",
         py::arg("points"), py::arg("deltas"), py::arg("counts"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
         py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"), py::arg("float32_kernel"));
+  m.def("composite_forward", &composite_forward,
+        "volume compositing of packed samples (CPU, OpenMP): [colour, opacity, depth, final, surface colour, weights]",
+        py::arg("sigmas"), py::arg("colours"), py::arg("deltas"), py::arg("t_mid"), py::arg("ray_indices"), py::arg("n_rays"));
+  m.def("composite_backward", &composite_backward, "its backward: [sigma gradient, colour gradient]",
+        py::arg("grad_colour"), py::arg("grad_opacity"), py::arg("grad_depth"), py::arg("grad_final"), py::arg("grad_surface"),
+        py::arg("sigmas"), py::arg("colours"), py::arg("deltas"), py::arg("t_mid"), py::arg("ray_indices"), py::arg("weights"),
+        py::arg("opacity"), py::arg("final_transmittance"));
   m.def("point_mesh_distance", &point_mesh_distance, "exact point-to-mesh distances through a BVH (CPU, OpenMP)");
 }
