@@ -434,7 +434,7 @@ class CountingRounds:
 
     def density_in_rounds(self, *args):
         result = self.extension.density_in_rounds(*args)
-        self.calls.append((len(args[1]), int(result[2].sum())))
+        self.calls.append((len(args[2]), int(result[3].sum())))
         return result
 
 

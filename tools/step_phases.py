@@ -60,7 +60,7 @@ class TimedExtension:
         start = time.perf_counter()
         result = self.extension.density_in_rounds(*args)
         seconds["  its C++ rounds"] += time.perf_counter() - start
-        counts["evaluated"].append(int(result[2].sum()))
+        counts["evaluated"].append(int(result[3].sum()))
         return result
 
 

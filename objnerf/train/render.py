@@ -236,7 +236,8 @@ def march_rays(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Te
 
 def kept_rows(sigmas: torch.Tensor, samples: RaySamples, min_transmittance: float) -> torch.Tensor:
     """The samples whose transmittance before them, ``exp(-sum_{j<i} sigma_j delta_j)`` along
-    their ray, exceeds ``min_transmittance`` (indices; a prefix of each ray)."""
+    their ray, exceeds ``min_transmittance`` (indices; a prefix of each ray). ``csrc/termination.cpp``
+    repeats these operations for the rounds: change both (a test compares them bit for bit)."""
     transmittance_before = torch.exp(-exclusive_sum_by_ray(sigmas * samples.deltas, samples.ray_indices, samples.n_rays))
     return (transmittance_before > min_transmittance).nonzero(as_tuple=True)[0]
 
@@ -273,33 +274,26 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
                               min_transmittance: float) -> tuple[RaySamples, DensityPass]:
     """:func:`terminate_early` with its density pass in rounds (``csrc/termination.cpp``): a
     ray's samples are evaluated 16, 16, 32, 64, ... at a time until its transmittance falls below
-    ``STOP_MARGIN * min_transmittance``, and the keep rule then runs over what was evaluated.
+    ``STOP_MARGIN * min_transmittance``, and the keep rule (:func:`kept_rows`, the same operations)
+    then runs there over what was evaluated; positions too are computed there, as
+    :meth:`RaySamples.positions` and the field's ``normalise`` compute them.
     Late in training that evaluates about half the marched samples
     (``tools/termination_rounds.py``). Every evaluated row is the one-pass's bit for bit, and every
-    sample the one-pass keeps is evaluated, so both keep the same samples (up to a transmittance
-    within rounding of the threshold) with the same density pass."""
-    n_rays = samples.n_rays
-    counts = torch.bincount(samples.ray_indices, minlength=n_rays)
+    sample the one-pass keeps is evaluated (the stop's margin is far beyond its rounding), so both
+    keep the same samples with the same density pass."""
     encoding = field.encoding
-    kernel = field.density_net.fused_kernel(samples.deltas)
+    kernel = field.density_net.fused_kernel(samples.t_starts)
     dtype = torch.bfloat16 if kernel == "amx" else torch.float32  # the kernel's own
     weights = [w.detach().to(dtype).contiguous() for w in field.density_net.weights()]
-    features, outputs, evaluated = fused.extension().density_in_rounds(
-        field.normalise(samples.positions(origins, directions)), samples.deltas, counts, encoding.tables.detach(),
-        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), FIRST_ROUND, kernel)
-    if int(evaluated.sum()) == len(samples.ray_indices):  # early in training every sample is evaluated
-        rows, seen, seen_outputs = None, samples, outputs
-    else:
-        first = torch.cumsum(counts, 0) - counts
-        rows = torch.repeat_interleave(first - (torch.cumsum(evaluated, 0) - evaluated), evaluated) + torch.arange(int(evaluated.sum()))
-        seen, seen_outputs = samples.subset(rows), outputs.index_select(0, rows)
-    keep = kept_rows(torch.exp(seen_outputs[:, 0]), seen, min_transmittance)
-    if len(keep) == len(samples.ray_indices):  # nothing dropped: skip the copies, as the one pass does
-        return samples, DensityPass(Precomputed(features), MLPActivations([], outputs))
-    if rows is not None:
-        keep = rows.index_select(0, keep)
-    return samples.subset(keep), DensityPass(Precomputed(features.index_select(0, keep)),
-                                             MLPActivations([], outputs.index_select(0, keep)))
+    features, outputs, kept, _ = fused.extension().density_in_rounds(
+        origins.detach().float().contiguous(), directions.detach().float().contiguous(), samples.t_starts.contiguous(),
+        samples.t_ends.contiguous(), samples.ray_indices.contiguous(), field.aabb, encoding.tables.detach(),
+        encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), min_transmittance,
+        FIRST_ROUND, kernel)
+    density_pass = DensityPass(Precomputed(features), MLPActivations([], outputs))
+    if len(kept) == len(samples.ray_indices):  # nothing dropped: skip the copies, as the one pass does
+        return samples, density_pass
+    return samples.subset(kept), density_pass
 
 
 @dataclass

@@ -15,10 +15,11 @@ std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions
 torch::Tensor point_mesh_distance(torch::Tensor points, torch::Tensor triangles);
 std::vector<bool> flush_subnormals_everywhere(bool on);
 bool mlp_amx();
-std::vector<torch::Tensor> density_in_rounds(torch::Tensor points, torch::Tensor deltas, torch::Tensor counts,
+std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_starts,
+                                             torch::Tensor t_ends, torch::Tensor ray_indices, torch::Tensor aabb,
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             std::vector<torch::Tensor> weights, double stop_optical, int64_t first_round,
-                                             std::string float32_kernel);
+                                             std::vector<torch::Tensor> weights, double stop_optical,
+                                             double min_transmittance, int64_t first_round, std::string float32_kernel);
 std::vector<torch::Tensor> composite_forward(torch::Tensor sigmas, torch::Tensor colours, torch::Tensor deltas,
                                              torch::Tensor t_mid, torch::Tensor ray_indices, int64_t n_rays);
 std::vector<torch::Tensor> composite_backward(torch::Tensor grad_colour, torch::Tensor grad_opacity, torch::Tensor grad_depth,
@@ -55,9 +56,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_backward_f32", &mlp_backward_f32, "its backward: [input gradient or empty, weight gradients], float32",
         py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"), py::arg("kernel"));
   m.def("density_in_rounds", &density_in_rounds,
-        "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP): [features, outputs, evaluated]",
-        py::arg("points"), py::arg("deltas"), py::arg("counts"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
-        py::arg("weights"), py::arg("stop_optical"), py::arg("first_round"), py::arg("float32_kernel"));
+        "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP) and its keep rule: "
+        "[kept features, kept outputs, kept rows, evaluated]",
+        py::arg("origins"), py::arg("directions"), py::arg("t_starts"), py::arg("t_ends"), py::arg("ray_indices"),
+        py::arg("aabb"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("weights"),
+        py::arg("stop_optical"), py::arg("min_transmittance"), py::arg("first_round"), py::arg("float32_kernel"));
   m.def("composite_forward", &composite_forward,
         "volume compositing of packed samples (CPU, OpenMP): [colour, opacity, depth, final, surface colour, weights]",
         py::arg("sigmas"), py::arg("colours"), py::arg("deltas"), py::arg("t_mid"), py::arg("ray_indices"), py::arg("n_rays"));
