@@ -33,7 +33,7 @@ import torch
 from objnerf.train.encoding import HashGridConfig, HashGridReference
 
 SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "compositing.cpp", "subnormals.cpp", "module.cpp")]
-HEADERS = [Path(__file__).resolve().parent / "csrc" / "mlp_common.h"]  # in the build key, not compiled alone
+HEADERS = [Path(__file__).resolve().parent / "csrc" / name for name in ("mlp_common.h", "packed.h")]  # in the build key, not compiled alone
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does

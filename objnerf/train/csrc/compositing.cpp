@@ -19,21 +19,9 @@
 #include <cmath>
 #include <vector>
 
-namespace {
+#include "packed.h"
 
-// starts[r] .. starts[r + 1]: the samples of ray r (ray_indices non-decreasing, in [0, n_rays))
-std::vector<int64_t> ray_starts(const torch::Tensor& ray_indices, int64_t n_rays) {
-  const int64_t n = ray_indices.size(0);
-  const int64_t* ray = ray_indices.data_ptr<int64_t>();
-  std::vector<int64_t> starts(n_rays + 1, n);
-  int64_t r = 0;
-  for (int64_t i = 0; i < n; ++i) {
-    TORCH_CHECK(ray[i] >= 0 && ray[i] < n_rays, "ray_indices out of range");
-    TORCH_CHECK(i == 0 || ray[i] >= ray[i - 1], "ray_indices must be non-decreasing");
-    while (r <= ray[i]) starts[r++] = i;
-  }
-  return starts;
-}
+namespace {
 
 void check(const torch::Tensor& sigmas, const torch::Tensor& colours, const torch::Tensor& deltas,
            const torch::Tensor& t_mid, const torch::Tensor& ray_indices) {
@@ -43,8 +31,8 @@ void check(const torch::Tensor& sigmas, const torch::Tensor& colours, const torc
               "colours must be S x 3 float32");
   TORCH_CHECK(deltas.dim() == 1 && deltas.size(0) == n && deltas.scalar_type() == torch::kFloat32, "deltas must be S float32");
   TORCH_CHECK(t_mid.dim() == 1 && t_mid.size(0) == n && t_mid.scalar_type() == torch::kFloat32, "t_mid must be S float32");
-  TORCH_CHECK(ray_indices.dim() == 1 && ray_indices.size(0) == n && ray_indices.scalar_type() == torch::kInt64,
-              "ray_indices must be S int64");
+  TORCH_CHECK(ray_indices.dim() == 1 && ray_indices.size(0) == n, "ray_indices must be S int64");
+  for (const auto* x : {&sigmas, &colours, &deltas, &t_mid}) TORCH_CHECK(x->is_contiguous(), "inputs must be contiguous");
 }
 
 }  // namespace
@@ -54,7 +42,7 @@ void check(const torch::Tensor& sigmas, const torch::Tensor& colours, const torc
 std::vector<torch::Tensor> composite_forward(torch::Tensor sigmas, torch::Tensor colours, torch::Tensor deltas,
                                              torch::Tensor t_mid, torch::Tensor ray_indices, int64_t n_rays) {
   check(sigmas, colours, deltas, t_mid, ray_indices);
-  const auto starts = ray_starts(ray_indices, n_rays);
+  const auto starts = objnerf_packed::ray_starts(ray_indices, n_rays);
   const auto options = sigmas.options();
   auto colour = torch::zeros({n_rays, 3}, options), surface = torch::zeros({n_rays, 3}, options);
   auto opacity = torch::zeros({n_rays}, options), depth = torch::zeros({n_rays}, options);
@@ -100,7 +88,7 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor grad_colour, torch::
     TORCH_CHECK(g->dim() == 2 && g->size(0) == n_rays && g->size(1) == 3 && g->is_contiguous(), "colour gradients must be R x 3");
   for (const auto* g : {&grad_opacity, &grad_depth, &grad_final, &final_transmittance})
     TORCH_CHECK(g->dim() == 1 && g->size(0) == n_rays && g->is_contiguous(), "per-ray gradients must be R");
-  const auto starts = ray_starts(ray_indices, n_rays);
+  const auto starts = objnerf_packed::ray_starts(ray_indices, n_rays);
   auto grad_sigmas = torch::empty_like(sigmas), grad_colours = torch::empty_like(colours);
   const float *sigma = sigmas.data_ptr<float>(), *c = colours.data_ptr<float>(), *delta = deltas.data_ptr<float>(),
               *t = t_mid.data_ptr<float>(), *w = weights.data_ptr<float>(), *o = opacity.data_ptr<float>(),

@@ -19,6 +19,8 @@
 #include <string>
 #include <vector>
 
+#include "packed.h"
+
 torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::vector<int64_t> resolutions,
                                std::vector<bool> dense, bool vectorised);
 torch::Tensor mlp_forward(torch::Tensor x, std::vector<torch::Tensor> weights);
@@ -62,25 +64,16 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
   for (const auto* t : {&t_starts, &t_ends})
     TORCH_CHECK(t->dim() == 1 && t->size(0) == n_samples && t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
                 "t_starts and t_ends must be contiguous S float32");
-  TORCH_CHECK(ray_indices.dim() == 1 && ray_indices.size(0) == n_samples && ray_indices.scalar_type() == torch::kInt64 &&
-                  ray_indices.is_contiguous(), "ray_indices must be contiguous S int64");
+  TORCH_CHECK(ray_indices.dim() == 1 && ray_indices.size(0) == n_samples, "ray_indices must be contiguous S int64");
   TORCH_CHECK(aabb.dim() == 2 && aabb.size(0) == 2 && aabb.size(1) == 3 && aabb.scalar_type() == torch::kFloat32,
               "aabb must be 2 x 3 float32");
   TORCH_CHECK(first_round >= 1, "first_round must be at least 1");
   TORCH_CHECK(!weights.empty(), "no density MLP layers");
   const bool amx = weights[0].scalar_type() == torch::kBFloat16;
   // each ray's samples: start[r] .. start[r] + count[r]
-  std::vector<int64_t> start(n_rays + 1, n_samples), count(n_rays, 0);
-  {
-    const int64_t* ray = ray_indices.data_ptr<int64_t>();
-    int64_t r = 0;
-    for (int64_t i = 0; i < n_samples; ++i) {
-      TORCH_CHECK(ray[i] >= 0 && ray[i] < n_rays, "ray_indices out of range");
-      TORCH_CHECK(i == 0 || ray[i] >= ray[i - 1], "ray_indices must be non-decreasing");
-      while (r <= ray[i]) start[r++] = i;
-    }
-    for (int64_t q = 0; q < n_rays; ++q) count[q] = start[q + 1] - start[q];
-  }
+  const auto start = objnerf_packed::ray_starts(ray_indices, n_rays);
+  std::vector<int64_t> count(n_rays);
+  for (int64_t r = 0; r < n_rays; ++r) count[r] = start[r + 1] - start[r];
   const auto box = aabb.contiguous();
   const float* bounds = box.data_ptr<float>();
   Positions where{origins.data_ptr<float>(), directions.data_ptr<float>(), t_starts.data_ptr<float>(),
