@@ -453,6 +453,7 @@ def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Pat
         trainer.train_step()
     assert trainer.field.rounds_here(torch.zeros(1)), "the fused kernels build here, with a fused density MLP"
     counting = CountingRounds(fused.extension())
+
     def render(in_rounds: bool | None):
         return render_view(trainer.field, trainer.grid, torch.from_numpy(setup.train_frames[0].transform_matrix).float(),
                            setup.dataset.intrinsics, setup.step, setup.max_samples, cfg.train.early_stop_transmittance,
