@@ -209,8 +209,10 @@ def encoding_throughput(implementation: str, repeats: int) -> float:
 def adam_step_seconds(trainer, repeats: int) -> dict:
     """Seconds of one field optimiser step on the trained field's own tables (a fixed cost of
     every step, whatever its batch): ``default`` steps the rows points can reach (the encoding's
-    live blocks), ``every_entry`` all of them, as before; alternating, on copies, with one random
-    gradient."""
+    live blocks), ``every_entry`` all of them; alternating, on copies, with one random
+    gradient. Training no longer takes this step apart: the fused backward steps each level's
+    table while its gradient is in cache (``fused.TableStepInBackward``), so this is what that
+    saves a pass over memory against, not a part of the step."""
     from objnerf.train.optim import Adam
 
     encoding, cfg = trainer.field.encoding, trainer.cfg.train

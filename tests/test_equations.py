@@ -339,6 +339,87 @@ def test_adam_matches_torch_optim_bitwise(fused: bool):
              eps=1e-15, fused=fused).load_state_dict(ours.state_dict())
 
 
+def adam_float64(p, g, m, v, lr: float, betas: tuple[float, float], eps: float, step: int):
+    """One Adam step in float64 (the optimiser module's equations), as an independent reference."""
+    p, g, m, v = (t.double() for t in (p, g, m, v))
+    m = betas[0] * m + (1 - betas[0]) * g
+    v = betas[1] * v + (1 - betas[1]) * g * g
+    p = p - lr / (1 - betas[0] ** step) * m / (v.sqrt() / math.sqrt(1 - betas[1] ** step) + eps)
+    return p, m, v
+
+
+@pytest.mark.parametrize("betas", [(0.9, 0.99), (0.3, 0.999)])
+def test_the_encodings_backward_takes_the_tables_adam_step(betas: tuple[float, float]):
+    """``HashGridFused.take_step_in_backward`` (``csrc/hashgrid.cpp``, ``csrc/adam.h``) against
+    the plain backward and the optimiser's fused step: the same tables, moments and point
+    gradients, bit for bit where torch runs its AVX2 kernel and to float rounding elsewhere, and
+    a float64 step from the plain gradient. Two dense levels whose live values are not a
+    multiple of 8 (torch steps the rest), rows beyond them untouched, no gradient left on the
+    tables, and a second backward in one step refused. A beta1 below 0.5 takes torch's other
+    lerp."""
+    from objnerf.train import fused
+    from objnerf.train.encoding import HashGridConfig
+    from objnerf.train.optim import Adam
+
+    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    config = HashGridConfig(levels=4, log2_table_size=12, features_per_level=2, base_resolution=4, finest_resolution=64)
+    in_backward, plain = fused.HashGridFused(config), fused.HashGridFused(config)
+    plain.tables.data.copy_(in_backward.tables.data)
+    live = in_backward.live_blocks()
+    assert [block.stop * 2 % 8 for _, block in live[:2]] == [2, 6] and live[2][1].stop == 4096  # 5^3, 11^3 corners; hashed
+    optimisers = [Adam([e.tables], lr=1e-2, betas=betas, eps=1e-15, fused=True, live_blocks={e.tables: live})
+                  for e in (in_backward, plain)]
+    in_backward.take_step_in_backward(optimisers[0].hand_over(in_backward.tables))
+    start = in_backward.tables.detach().clone()
+    same_bits = torch.backends.cpu.get_cpu_capability() == "AVX2"  # torch's AVX2 kernel rounds as csrc/adam.h
+    generator = torch.Generator().manual_seed(5)
+    for step in range(1, 5):
+        points = torch.rand(3000, 3, generator=generator)
+        upstream = torch.randn(3000, config.output_dim, generator=generator)
+        before = [plain.tables.detach().clone()] + [optimisers[1].state[0][k].clone() if step > 1 else torch.zeros_like(start)
+                                                    for k in ("exp_avg", "exp_avg_sq")]
+        point_grads = []
+        for encoding, optimiser in zip((in_backward, plain), optimisers):
+            optimiser.zero_grad()
+            optimiser.lr = 1e-2 * 0.7 ** step
+            x = points.clone().requires_grad_(step == 2)  # one step with the points' gradients too
+            (encoding(x) * upstream).sum().backward()
+            optimiser.step()
+            point_grads.append(x.grad)
+        gradient = plain.tables.grad
+        assert in_backward.tables.grad is None, "the backward took the step and left no gradient"
+        if step == 2:
+            assert torch.equal(point_grads[0], point_grads[1]), "the points' gradients read the tables before their step"
+        ours, theirs = optimisers[0].state[0], optimisers[1].state[0]
+        assert float(ours["step"]) == float(theirs["step"]) == step
+        for a, b in ((in_backward.tables, plain.tables), (ours["exp_avg"], theirs["exp_avg"]),
+                     (ours["exp_avg_sq"], theirs["exp_avg_sq"])):
+            if same_bits:
+                assert torch.equal(a, b)
+            torch.testing.assert_close(a.detach(), b.detach(), rtol=1e-6, atol=1e-12)
+        for level, block in live:
+            p, m, v = adam_float64(before[0][level, block], gradient[level, block], before[1][level, block],
+                                   before[2][level, block], 1e-2 * 0.7 ** step, betas, 1e-15, step)
+            np.testing.assert_allclose(in_backward.tables.detach()[level, block].double(), p, rtol=1e-5, atol=1e-9)
+            np.testing.assert_allclose(ours["exp_avg"][level, block].double(), m, rtol=1e-5, atol=1e-7)  # m ~ 0.1
+            np.testing.assert_allclose(ours["exp_avg_sq"][level, block].double(), v, rtol=1e-5, atol=1e-10)
+    assert torch.equal(in_backward.tables.detach()[0, 125:], start[0, 125:]), "rows no point reaches stay as they were"
+    assert not torch.equal(in_backward.tables.detach()[0, :125], start[0, :125])
+    with pytest.raises(RuntimeError, match="second backward"):  # no zero_grad since the last step's
+        in_backward(torch.rand(10, 3)).sum().backward()
+    optimisers[0].zero_grad()
+    with pytest.raises(RuntimeError, match="second backward"):  # two passes in one graph
+        (in_backward(torch.rand(10, 3)).sum() + in_backward(torch.rand(10, 3)).sum()).backward()
+    in_backward.enabled = False  # the plain path: a gradient, stepped by the optimiser as before
+    optimisers[0].zero_grad()
+    in_backward(torch.rand(10, 3)).sum().backward()
+    assert in_backward.tables.grad is not None
+    with pytest.raises(ValueError, match="not one of the parameters"):
+        optimisers[0].hand_over(plain.tables)
+    with pytest.raises(ValueError, match="fused step"):
+        Adam([plain.tables], lr=1e-2, betas=betas, eps=1e-15, fused=False).hand_over(plain.tables)
+
+
 def test_adam_live_blocks_change_nothing_but_the_work():
     """The fused step over a hash encoding's live blocks only (its dense levels' reachable rows)
     gives bitwise the parameters and moments of the step over every entry, for gradients from

@@ -968,6 +968,33 @@ def test_fused_and_reference_kernels_train_to_the_same_metrics(cup_close: Path, 
     assert abs(fused_run["depth_mae_cm"] - reference_run["depth_mae_cm"]) < 0.05, metrics
 
 
+def test_the_tables_stepped_in_the_backward_train_the_field_the_optimiser_would(cup_close: Path):
+    """The trainer hands the tables' Adam step to the fused backward (``fused.TableStepInBackward``,
+    ``optim.Adam.hand_over``): 30 steps from one seed with it and with the optimiser stepping the
+    tables end with the same field, bit for bit where torch runs its AVX2 Adam kernel (which
+    ``csrc/adam.h`` rounds as) and to float rounding elsewhere, and the same step counts."""
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = compose("train", [f"data={cup_close}", "object=cup", "out_dir=/nonexistent", "train.steps=30", *SMALL_TRAIN])
+    fields, counts = [], []
+    for hand_over in (True, False):
+        trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
+        assert trainer.field.fused and trainer.field.encoding.table_step is not None, "the trainer hands the step over"
+        if not hand_over:
+            trainer.field.encoding.table_step = None
+        for _ in range(30):
+            trainer.train_step()
+        assert (trainer.field.encoding.tables.grad is None) == hand_over
+        fields.append(trainer.field.state_dict())
+        counts.append([float(s["step"]) for s in trainer.field_optimizer.state.values()])
+    assert counts[0] == counts[1] == [30.0] * len(counts[0])
+    same_bits = torch.backends.cpu.get_cpu_capability() == "AVX2"
+    for name, value in fields[0].items():
+        if same_bits:
+            assert torch.equal(value, fields[1][name]), name
+        torch.testing.assert_close(value, fields[1][name], rtol=1e-4, atol=1e-7)
+
+
 def test_required_fused_kernels_that_cannot_build_are_a_one_line_error(tiny_dataset: Path, tmp_path: Path):
     env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), OBJNERF_BUILD_DIR=str(tmp_path / "builds"))
     result = subprocess.run([sys.executable, "-m", "objnerf.train", f"data={tiny_dataset}", "object=cup",

@@ -5,7 +5,8 @@
 times STEPS more (default 60) with a clock around each phase of a step: marching, the no-grad
 early-termination pass (its C++ rounds alone beside it), the field's forward pass,
 compositing (its forward; its backward is in the backward pass's), the loss, the backward pass,
-the optimiser step and the occupancy grid's refreshes; "other" is the rest of the step (drawing
+the optimiser step (the MLPs' weights: the hash tables are stepped inside the backward pass,
+``fused.TableStepInBackward``) and the occupancy grid's refreshes; "other" is the rest of the step (drawing
 and casting the rays, gathering their pixels, bookkeeping).
 Milliseconds a step, and the median samples a step marched, evaluated by the rounds and kept.
 The default config, on every core (``train.threads: 0``).

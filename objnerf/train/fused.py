@@ -1,4 +1,5 @@
-"""The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``), the ray marcher
+"""The fused CPU kernels: the hash encoding (``csrc/hashgrid.cpp``; its backward can take the
+tables' Adam step, ``csrc/adam.h``), the ray marcher
 (``csrc/marching.cpp``), the field's MLPs on AMX tiles (``csrc/mlp.cpp``, where the CPU has them)
 or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py`` uses both), early
 termination's density pass in rounds (``csrc/termination.cpp``), volume compositing
@@ -31,9 +32,10 @@ from pathlib import Path
 import torch
 
 from objnerf.train.encoding import HashGridConfig, HashGridReference
+from objnerf.train.optim import BackwardStep
 
 SOURCES = [Path(__file__).resolve().parent / "csrc" / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "compositing.cpp", "subnormals.cpp", "module.cpp")]
-HEADERS = [Path(__file__).resolve().parent / "csrc" / name for name in ("mlp_common.h", "packed.h")]  # in the build key, not compiled alone
+HEADERS = [Path(__file__).resolve().parent / "csrc" / name for name in ("mlp_common.h", "packed.h", "adam.h")]  # in the build key, not compiled alone
 # OBJNERF_BUILD_DIR moves the builds (say, to node-local disk on a cluster)
 BUILDS = Path(os.environ.get("OBJNERF_BUILD_DIR", Path(__file__).resolve().parents[2] / "build" / "torch_extensions"))
 # -ffp-contract=off: the marcher must round exactly as its PyTorch reference does
@@ -114,10 +116,10 @@ class Precomputed:
 
 class _HashGridFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, points, tables, resolutions, dense, precomputed):
+    def forward(ctx, points, tables, resolutions, dense, precomputed, table_step):
         points = points.contiguous()
         ctx.save_for_backward(points, tables)
-        ctx.resolutions, ctx.dense = resolutions, dense
+        ctx.resolutions, ctx.dense, ctx.table_step = resolutions, dense, table_step
         if precomputed is not None:
             return precomputed.features
         return extension().forward(points, tables, resolutions, dense)
@@ -125,9 +127,41 @@ class _HashGridFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         points, tables = ctx.saved_tensors
-        grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
-                                                        ctx.needs_input_grad[0])
-        return (grad_points if ctx.needs_input_grad[0] else None), grad_tables, None, None, None
+        want_points = ctx.needs_input_grad[0]
+        if ctx.table_step is None or not ctx.needs_input_grad[1]:
+            grad_tables, grad_points = extension().backward(grad_out, points, tables, ctx.resolutions, ctx.dense,
+                                                            want_points)
+        else:  # the tables are stepped here and have no gradient
+            grad_tables = None
+            grad_points = ctx.table_step.run(grad_out, points, tables, ctx.resolutions, ctx.dense, want_points)
+        return (grad_points if want_points else None), grad_tables, None, None, None, None
+
+
+class TableStepInBackward:
+    """The tables' Adam step taken by the encoding's backward (``extension().backward_adam``):
+    each level's gradient is scattered into a scratch table that stays in cache and stepped at
+    once, instead of the whole 67 MB gradient going to memory for the optimiser to read back
+    (``csrc/hashgrid.cpp``, ``TableStep``; ``docs/performance.md``, seventeenth round)."""
+
+    def __init__(self, step: BackwardStep, live_rows: list[int]):
+        self.step, self.live_rows = step, live_rows
+
+    def run(self, grad_out, points, tables, resolutions, dense, want_points) -> torch.Tensor:
+        adam = self.step.begin()
+        grad_points, tails = extension().backward_adam(grad_out, points, tables, resolutions, dense, want_points, True,
+                                                       adam["exp_avg"], adam["exp_avg_sq"], self.live_rows, adam["lr"],
+                                                       adam["beta1"], adam["beta2"], adam["eps"], adam["step"])
+        # each level's last live values past a whole group of 8: torch's kernel, which rounds
+        # them as its own scalar loop does (csrc/adam.h)
+        views = []
+        for level, rows in enumerate(self.live_rows):
+            values = rows * tables.shape[2]
+            first = values - values % 8
+            if first < values:
+                views.append((tables[level].view(-1)[first:values], tails[level, :values - first],
+                              adam["exp_avg"][level].view(-1)[first:values], adam["exp_avg_sq"][level].view(-1)[first:values]))
+        self.step.step_views(views)
+        return grad_points
 
 
 class HashGridFused(HashGridReference):
@@ -137,6 +171,14 @@ class HashGridFused(HashGridReference):
         super().__init__(config)
         self.dense = [config.level_is_dense(r) for r in self.resolutions]
         self.enabled = True  # False: compute with the reference (the bench compares both on one field)
+        self.table_step: TableStepInBackward | None = None
+
+    def take_step_in_backward(self, step: BackwardStep) -> None:
+        """Have the fused backward take the tables' optimiser step (``step``:
+        ``optim.Adam.hand_over(tables)``); it then leaves ``tables.grad`` empty. On the plain
+        path (``enabled`` False, CUDA) the tables get their gradient as before."""
+        rows = [block.stop for _, block in self.live_blocks()]
+        self.table_step = TableStepInBackward(step, rows)
 
     def forward(self, points: torch.Tensor, precomputed: Precomputed | None = None) -> torch.Tensor:
         """``precomputed``: this encoding's output at ``points``, made earlier without grad."""
@@ -144,7 +186,7 @@ class HashGridFused(HashGridReference):
             return super().forward(points)
         if precomputed is not None and precomputed.features.shape != (len(points), self.output_dim):
             raise ValueError("precomputed features do not match the points")
-        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed)
+        return _HashGridFunction.apply(points, self.tables, self.resolutions, self.dense, precomputed, self.table_step)
 
 
 class _CompositingFunction(torch.autograd.Function):

@@ -26,6 +26,12 @@ those. The values outside never change anyway: with ``g = m = v = 0`` the step i
 ``p - lr * 0 / (0 + eps) = p``. The hash encoding's dense coarse levels use 0.33 M of their
 2.6 M table entries, so the bench's tables step over 6.1 M entries, not 8.4 M (bitwise the same
 result, ``tests/test_equations.py``).
+
+:meth:`Adam.hand_over` lets the backward that computes a parameter's gradient take its step
+instead (the fused hash encoding's, ``fused.HashGridFused.take_step_in_backward``: each level's
+table stepped while its gradient is in cache, so the tables' 67 MB gradient is never written to
+memory and read back). That backward leaves no gradient, so :meth:`Adam.step` passes the
+parameter by; the arithmetic is this fused step's (``csrc/adam.h``).
 """
 
 from __future__ import annotations
@@ -51,10 +57,27 @@ class Adam:
             self.live_blocks[index] = list(blocks)
         self.lr, self.betas, self.eps, self.fused = float(lr), (float(betas[0]), float(betas[1])), float(eps), fused
         self.state: dict[int, dict[str, torch.Tensor]] = {}  # parameter index -> step, exp_avg, exp_avg_sq
+        self.handed_over: list[BackwardStep] = []
 
     def zero_grad(self) -> None:
+        """Gradients to None, and a new step for the steps handed over to a backward."""
         for p in self.params:
             p.grad = None
+        for step in self.handed_over:
+            step.taken = False
+
+    def hand_over(self, param: torch.Tensor) -> BackwardStep:
+        """Let the backward that computes ``param``'s gradient take its step (module docstring);
+        where a backward makes a gradient for it after all (the plain path), :meth:`step` steps
+        it as before."""
+        index = next((i for i, p in enumerate(self.params) if p is param), None)
+        if index is None:
+            raise ValueError("Adam: hand_over names a tensor that is not one of the parameters")
+        if not self.fused:
+            raise ValueError("Adam: hand_over needs the fused step")
+        step = BackwardStep(self, index)
+        self.handed_over.append(step)
+        return step
 
     def _state(self, index: int) -> dict[str, torch.Tensor]:
         if index not in self.state:
@@ -89,10 +112,7 @@ class Adam:
                 exp_avgs.append(state["exp_avg"][block])
                 exp_avg_sqs.append(state["exp_avg_sq"][block])
                 steps.append(state["step"])
-        beta1, beta2 = self.betas
-        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=self.lr,
-                           beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps, maximize=False,
-                           grad_scale=None, found_inf=None)
+        fused_adam(params, grads, exp_avgs, exp_avg_sqs, steps, self.lr, self.betas, self.eps)
 
     def _single_step(self, param: torch.Tensor, state: dict[str, torch.Tensor]) -> None:
         beta1, beta2 = self.betas
@@ -128,3 +148,42 @@ class Adam:
                 "exp_avg": entry["exp_avg"].to(p).clone(), "exp_avg_sq": entry["exp_avg_sq"].to(p).clone()}
         self.state = state
         self.lr = float(groups[0]["lr"])
+
+
+def fused_adam(params, grads, exp_avgs, exp_avg_sqs, steps, lr: float, betas: tuple[float, float], eps: float) -> None:
+    """PyTorch's fused Adam kernel over matching lists of tensors (``steps``: each one's count
+    after this step, which the kernel only reads)."""
+    torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr, beta1=betas[0],
+                       beta2=betas[1], weight_decay=0.0, eps=eps, maximize=False, grad_scale=None, found_inf=None)
+
+
+class BackwardStep:
+    """One parameter's Adam step, taken by the backward that computes its gradient
+    (:meth:`Adam.hand_over`): that backward calls :meth:`begin` once a step for the moments and
+    this step's constants, steps the values itself, and may leave some to :meth:`step_views`."""
+
+    def __init__(self, optimiser: Adam, index: int):
+        self.optimiser, self.index = optimiser, index
+        self.taken = False  # this step's already; zero_grad starts the next
+
+    def begin(self) -> dict:
+        """Counts the step; returns ``exp_avg``, ``exp_avg_sq`` (made on the first step), ``lr``,
+        ``beta1``, ``beta2``, ``eps`` and ``step`` (the count after this step)."""
+        if self.taken:
+            raise RuntimeError("Adam: a second backward through the same parameters in one step would step them "
+                               "twice; call zero_grad() between steps")
+        self.taken = True
+        optimiser = self.optimiser
+        state = optimiser._state(self.index)
+        state["step"] += 1
+        return {"exp_avg": state["exp_avg"], "exp_avg_sq": state["exp_avg_sq"], "lr": optimiser.lr,
+                "beta1": optimiser.betas[0], "beta2": optimiser.betas[1], "eps": optimiser.eps,
+                "step": float(state["step"])}
+
+    def step_views(self, views: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]) -> None:
+        """This step on parts of the parameter: (parameter, gradient, exp_avg, exp_avg_sq) views,
+        with PyTorch's fused kernel, after :meth:`begin`."""
+        if views:
+            step = self.optimiser.state[self.index]["step"]
+            fused_adam(*map(list, zip(*views)), [step] * len(views), self.optimiser.lr, self.optimiser.betas,
+                       self.optimiser.eps)

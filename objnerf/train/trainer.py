@@ -177,6 +177,9 @@ class Trainer:
         self.field_optimizer = Adam(self.field.parameters(), lr=cfg.train.lr, fused=True,
                                     betas=tuple(cfg.train.adam_betas), eps=cfg.train.adam_eps,
                                     live_blocks={encoding.tables: encoding.live_blocks()})
+        if hasattr(encoding, "take_step_in_backward"):
+            # the fused backward steps each level's table while its gradient is in cache
+            encoding.take_step_in_backward(self.field_optimizer.hand_over(encoding.tables))
         self.pose_optimizer = Adam(self.poses.parameters(), lr=cfg.train.extrinsics_lr_start, fused=False,
                                    betas=tuple(cfg.train.extrinsics_adam_betas), eps=cfg.train.extrinsics_adam_eps)
         self.pool = setup.pool.to(device)

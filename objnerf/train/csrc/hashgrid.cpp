@@ -29,6 +29,9 @@
 #if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
+#include <omp.h>
+
+#include "adam.h"
 
 namespace {
 
@@ -548,35 +551,66 @@ void backward_level_f2_avx2(const float* x, const float* upstream, float* level_
 }
 #endif
 
-// g_level_major: the upstream gradient as L x N x F.
+// The tables' Adam step taken inside the backward (hashgrid_backward_adam): a thread scatters
+// a level's gradient into its own scratch table, which stays in cache, and steps that level's
+// live values at once; the 67 MB gradient of all levels never goes to memory and back.
+struct TableStep {
+  float* tables;                       // L x T x F, stepped in place
+  float* exp_avg;                      // Adam's moments, L x T x F
+  float* exp_avg_sq;
+  float* scratch;                      // T x F for each OpenMP thread
+  float* tails;                        // L x 8: each level's gradient past its vector part
+  const std::vector<int64_t>* live;    // each level's live values (rows points can reach, x F)
+  objnerf_adam::Constants constants;
+
+  // Level l's gradient is complete in `grad`: step its live values, leaving the last few
+  // (vector_part) to torch through `tails`.
+  void level(int64_t l, const float* grad, int64_t level_stride) const {
+    const int64_t n = (*live)[l], stepped = objnerf_adam::vector_part(n);
+    const int64_t offset = l * level_stride;
+    objnerf_adam::step_values(tables + offset, grad, exp_avg + offset, exp_avg_sq + offset, stepped, constants);
+    std::memcpy(tails + 8 * l, grad + stepped, sizeof(float) * (n - stepped));
+  }
+};
+
+// g_level_major: the upstream gradient as L x N x F. With `step`, the gradient goes to its
+// scratch and the tables are stepped (grad_table unused); else to grad_table (L x T x F).
 template <int F>
 void backward_impl(const float* x, const float* g_level_major, const float* table, float* grad_table, float* grad_points_by_level,
-                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime, bool vectorised) {
+                   int64_t n, const std::vector<Level>& levels, int64_t table_size, int64_t f_runtime, bool vectorised,
+                   const TableStep* step) {
   const int64_t f = F > 0 ? F : f_runtime;
   const int64_t n_levels = static_cast<int64_t>(levels.size());
   const uint32_t mask = static_cast<uint32_t>(table_size - 1);
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < n_levels; ++l) {
-    float* level_grad = grad_table + l * table_size * f;
-    std::memset(level_grad, 0, sizeof(float) * table_size * f);  // zeroed by the thread that fills it
+    float* level_grad = step != nullptr ? step->scratch + omp_get_thread_num() * table_size * f : grad_table + l * table_size * f;
+    // zeroed by the thread that fills it, just before, so the scatter's adds find it in cache;
+    // a scratch only where points can reach (they never add beyond)
+    std::memset(level_grad, 0, sizeof(float) * (step != nullptr ? (*step->live)[l] : table_size * f));
     const float* level_table = table + l * table_size * f;
     const float* upstream_level = g_level_major + l * n * f;
     float* gp = grad_points_by_level != nullptr ? grad_points_by_level + l * n * 3 : nullptr;
+    bool done = false;
 #ifdef __AVX512F__
     if (vectorised && F == 2) {
       backward_level_f2_avx512(x, upstream_level, level_grad, level_table, gp, n, levels[l], mask);
-      continue;
+      done = true;
     }
 #elif defined(OBJNERF_AVX2_HASHGRID)
     if (vectorised && F == 2) {
       backward_level_f2_avx2(x, upstream_level, level_grad, level_table, gp, n, levels[l], mask);
-      continue;
+      done = true;
     }
 #endif
-    const float resolution = static_cast<float>(levels[l].resolution);
-    for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
-      backward_point(cell, upstream_level + p * f, level_grad, level_table, gp != nullptr ? gp + 3 * p : nullptr, resolution, f);
-    });
+    if (!done) {
+      const float resolution = static_cast<float>(levels[l].resolution);
+      for_each_cell(x, n, levels[l], mask, level_grad, f, [&](int64_t p, const Cell& cell) {
+        backward_point(cell, upstream_level + p * f, level_grad, level_table, gp != nullptr ? gp + 3 * p : nullptr, resolution, f);
+      });
+    }
+    // the points' gradients above read this level's table: it is stepped only after them
+    if (step != nullptr) step->level(l, level_grad, table_size * f);
   }
 }
 
@@ -636,11 +670,13 @@ torch::Tensor hashgrid_forward(torch::Tensor points, torch::Tensor tables, std::
   return rows;
 }
 
-// Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
-std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
-                                             std::vector<int64_t> resolutions, std::vector<bool> dense,
-                                             bool want_point_grad, bool vectorised) {
-  check_inputs(points, tables, resolutions.size());
+namespace {
+
+// The backward's common part: checks, the upstream gradient made level-major, the scatter.
+// Returns grad_points (summed over the levels) or an empty tensor.
+torch::Tensor run_backward(torch::Tensor grad_out, const torch::Tensor& points, const torch::Tensor& tables,
+                           const std::vector<int64_t>& resolutions, const std::vector<bool>& dense, bool want_point_grad,
+                           bool vectorised, float* grad_tables, const TableStep* step) {
   const auto levels = make_levels(resolutions, dense);
   const int64_t n = points.size(0), n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
   TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == n && grad_out.size(1) == n_levels * f, "grad_out must be N x (L F)");
@@ -649,15 +685,61 @@ std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tens
   // N x L x F -> L x N x F, one contiguous stream per level
   auto level_major = torch::empty({n_levels, n, f}, grad_out.options());
   rows_to_level_major(grad_out.data_ptr<float>(), level_major.data_ptr<float>(), n, n_levels, f);
-  auto grad_tables = torch::empty_like(tables);
   auto point_grad_by_level = want_point_grad ? torch::empty({n_levels, n, 3}, points.options()) : torch::Tensor();
   float* gpl = want_point_grad ? point_grad_by_level.data_ptr<float>() : nullptr;
   if (f == 2) {
-    backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f, vectorised);
+    backward_impl<2>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables, gpl, n,
+                     levels, table_size, f, vectorised, step);
   } else {
-    backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables.data_ptr<float>(),
-                     gpl, n, levels, table_size, f, vectorised);
+    backward_impl<0>(points.data_ptr<float>(), level_major.data_ptr<float>(), tables.data_ptr<float>(), grad_tables, gpl, n,
+                     levels, table_size, f, vectorised, step);
   }
-  return {grad_tables, want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor()};
+  return want_point_grad ? point_grad_by_level.sum(0) : torch::Tensor();
+}
+
+}  // namespace
+
+// Returns (grad_tables, grad_points); grad_points is empty unless want_point_grad.
+std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
+                                             std::vector<int64_t> resolutions, std::vector<bool> dense,
+                                             bool want_point_grad, bool vectorised) {
+  check_inputs(points, tables, resolutions.size());
+  auto grad_tables = torch::empty_like(tables);
+  auto grad_points = run_backward(grad_out, points, tables, resolutions, dense, want_point_grad, vectorised,
+                                  grad_tables.data_ptr<float>(), nullptr);
+  return {grad_tables, grad_points};
+}
+
+// The backward that takes the tables' Adam step itself, level by level (TableStep; the
+// arithmetic is csrc/adam.h's): exp_avg and exp_avg_sq are the tables' moments, stepped in
+// place with the tables; live_rows each level's rows points can reach (the encoding's live
+// blocks; nothing beyond ever has a gradient, and it stays as it is); step the step count after
+// this step. Returns (grad_points or empty, tails): tails (L x 8) holds the gradient of each
+// level's last (live_rows F) % 8 live values, which the caller steps with torch's own kernel.
+std::vector<torch::Tensor> hashgrid_backward_adam(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
+                                                  std::vector<int64_t> resolutions, std::vector<bool> dense,
+                                                  bool want_point_grad, bool vectorised, torch::Tensor exp_avg,
+                                                  torch::Tensor exp_avg_sq, std::vector<int64_t> live_rows, double lr,
+                                                  double beta1, double beta2, double eps, double step) {
+  check_inputs(points, tables, resolutions.size());
+  for (const auto* moment : {&exp_avg, &exp_avg_sq}) {
+    TORCH_CHECK(moment->device().is_cpu() && moment->scalar_type() == torch::kFloat32 && moment->is_contiguous() &&
+                    moment->sizes() == tables.sizes(),
+                "Adam's moments must be contiguous float32 CPU tensors shaped as the tables");
+  }
+  const int64_t n_levels = tables.size(0), table_size = tables.size(1), f = tables.size(2);
+  TORCH_CHECK(static_cast<int64_t>(live_rows.size()) == n_levels, "one live row count per level");
+  std::vector<int64_t> live_values;
+  for (const int64_t rows : live_rows) {
+    TORCH_CHECK(rows >= 0 && rows <= table_size, "live rows must lie in [0, T]");
+    live_values.push_back(rows * f);
+  }
+  auto scratch = torch::empty({omp_get_max_threads(), table_size, f}, tables.options());
+  auto tails = torch::zeros({n_levels, 8}, tables.options());
+  const TableStep table_step{tables.data_ptr<float>(), exp_avg.data_ptr<float>(), exp_avg_sq.data_ptr<float>(),
+                             scratch.data_ptr<float>(), tails.data_ptr<float>(), &live_values,
+                             objnerf_adam::constants(lr, beta1, beta2, eps, step)};
+  auto grad_points = run_backward(grad_out, points, tables, resolutions, dense, want_point_grad, vectorised, nullptr,
+                                  &table_step);
+  return {grad_points, tails};
 }

@@ -9,6 +9,11 @@ std::string hashgrid_vector_isa();
 std::vector<torch::Tensor> hashgrid_backward(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
                                              std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              bool want_point_grad, bool vectorised);
+std::vector<torch::Tensor> hashgrid_backward_adam(torch::Tensor grad_out, torch::Tensor points, torch::Tensor tables,
+                                                  std::vector<int64_t> resolutions, std::vector<bool> dense,
+                                                  bool want_point_grad, bool vectorised, torch::Tensor exp_avg,
+                                                  torch::Tensor exp_avg_sq, std::vector<int64_t> live_rows, double lr,
+                                                  double beta1, double beta2, double eps, double step);
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor t_near, torch::Tensor t_far,
                                  torch::Tensor offsets, double step, int64_t max_samples, torch::Tensor occupied,
                                  torch::Tensor aabb, int64_t resolution);
@@ -41,6 +46,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
         py::arg("grad_out"), py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
         py::arg("want_point_grad"), py::arg("vectorised") = true);
+  m.def("backward_adam", &hashgrid_backward_adam,
+        "the backward that takes the tables' Adam step level by level: [point gradient or empty, L x 8 tail gradients]",
+        py::arg("grad_out"), py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"),
+        py::arg("want_point_grad"), py::arg("vectorised"), py::arg("exp_avg"), py::arg("exp_avg_sq"), py::arg("live_rows"),
+        py::arg("lr"), py::arg("beta1"), py::arg("beta2"), py::arg("eps"), py::arg("step"));
   m.def("vector_isa", &hashgrid_vector_isa, "the hash grid's vector paths compiled in: 'avx512', 'avx2' or '' (none)");
   m.def("march", &march, "ray marching through the occupancy grid, packed samples (CPU, OpenMP)");
   m.def("flush_subnormals_everywhere", &flush_subnormals_everywhere,
