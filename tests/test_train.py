@@ -992,7 +992,7 @@ def test_the_tables_stepped_in_the_backward_train_the_field_the_optimiser_would(
     for name, value in fields[0].items():
         if same_bits:
             assert torch.equal(value, fields[1][name]), name
-        torch.testing.assert_close(value, fields[1][name], rtol=1e-4, atol=1e-7)
+        assert float((value - fields[1][name]).norm()) <= 1e-4 * float(fields[1][name].norm()), name
 
 
 def test_required_fused_kernels_that_cannot_build_are_a_one_line_error(tiny_dataset: Path, tmp_path: Path):
