@@ -49,9 +49,7 @@ class Adam:
         for param, blocks in (live_blocks or {}).items():
             if not fused:
                 raise ValueError("Adam: live_blocks needs the fused step")
-            index = next((i for i, p in enumerate(self.params) if p is param), None)
-            if index is None:
-                raise ValueError("Adam: live_blocks names a tensor that is not one of the parameters")
+            index = self._index_of(param, "live_blocks")
             if not all(param[block].is_contiguous() for block in blocks):
                 raise ValueError("Adam: each live block must be a contiguous part of its parameter")
             self.live_blocks[index] = list(blocks)
@@ -70,14 +68,18 @@ class Adam:
         """Let the backward that computes ``param``'s gradient take its step (module docstring);
         where a backward makes a gradient for it after all (the plain path), :meth:`step` steps
         it as before."""
-        index = next((i for i, p in enumerate(self.params) if p is param), None)
-        if index is None:
-            raise ValueError("Adam: hand_over names a tensor that is not one of the parameters")
+        index = self._index_of(param, "hand_over")
         if not self.fused:
             raise ValueError("Adam: hand_over needs the fused step")
         step = BackwardStep(self, index)
         self.handed_over.append(step)
         return step
+
+    def _index_of(self, param: torch.Tensor, option: str) -> int:
+        index = next((i for i, p in enumerate(self.params) if p is param), None)
+        if index is None:
+            raise ValueError(f"Adam: {option} names a tensor that is not one of the parameters")
+        return index
 
     def _state(self, index: int) -> dict[str, torch.Tensor]:
         if index not in self.state:
