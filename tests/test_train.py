@@ -191,6 +191,56 @@ def test_fused_marcher_matches_the_reference_on_axis_rays_and_a_sparse_grid():
     assert torch.equal(got.t_starts, expected.t_starts)
 
 
+def grazing_block_faces(seed: int, resolution: int, scale: float):
+    """Rays lying in the planes of the grid's x block faces (every 8th cell), or a rounding error
+    to 1e-5 of the box across them, nearly parallel to them, from origins up to ``scale`` away,
+    through a grid whose cells just beyond those faces are occupied in patches: where the
+    marcher skips an empty block's stretch, a margin too thin for the float rounding of a
+    position drops or adds samples here."""
+    generator = torch.Generator().manual_seed(seed)
+    lower = (torch.rand(3, generator=generator) - 0.5) * scale
+    extent = 0.1 + torch.rand(3, generator=generator) * 0.4
+    aabb = torch.stack([lower, lower + extent])
+    grid = OccupancyGrid(aabb, resolution, 0.01, decay=0.95, threshold_opacity=0.01)
+    occupied = torch.rand(resolution, resolution, resolution, generator=generator) < 0.01  # z, y, x
+    faces = torch.arange(8, resolution, 8)
+    occupied[:, :, faces] |= torch.rand(resolution, resolution, len(faces), generator=generator) < 0.3
+    grid.occupied.copy_(occupied.flatten())
+    grid.updated.fill_(True)
+    n = 4000
+    points = lower + torch.rand(n, 3, generator=generator) * extent
+    face = faces[torch.randint(len(faces), (n,), generator=generator)].float()
+    nudge = torch.tensor([0.0, 1e-7, -1e-7, 1e-6, -1e-6, 1e-5, -1e-5])[torch.randint(7, (n,), generator=generator)]
+    points[:, 0] = lower[0] + (face / resolution + nudge) * extent[0]
+    directions = torch.randn(n, 3, generator=generator)
+    tilt = torch.tensor([0.0, 1e-7, 1e-5, 1e-3])[torch.randint(4, (n,), generator=generator)]
+    directions[:, 0] = torch.randn(n, generator=generator) * tilt
+    directions = torch.nn.functional.normalize(directions, dim=-1)
+    origins = points - directions * (0.3 + torch.rand(n, 1, generator=generator))
+    t_near, t_far = intersect_aabb(origins, directions, aabb)
+    hits = torch.isfinite(t_near)
+    offsets = torch.rand(int(hits.sum()), generator=generator)
+    return origins[hits], directions[hits], t_near[hits].clamp(min=0), t_far[hits], grid, offsets
+
+
+# a margin of zero fails the first four (a scratch build of the marcher, tried); the last two add
+# the 64^3 grid and one that is not a multiple of the blocks
+@pytest.mark.parametrize("seed, resolution, scale", [(9, 20, 100.0), (21, 20, 10.0), (29, 20, 0.1), (46, 32, 0.1),
+                                                     (0, 64, 1.0), (7, 13, 10.0)])
+def test_fused_marcher_matches_the_reference_where_rays_graze_empty_blocks(seed: int, resolution: int, scale: float):
+    """The fused marcher passes over the steps of a ray's stretch through an empty block of
+    cells (``csrc/marching.cpp``): on rays grazing the blocks' faces, off-centre boxes and a
+    grid that is not a multiple of the blocks, still the reference's samples bit for bit."""
+    origins, directions, t_near, t_far, grid, offsets = grazing_block_faces(seed, resolution, scale)
+    step = float((grid.aabb[1] - grid.aabb[0]).norm()) / 256
+    steps = march_steps(t_near, t_far, step, 1024)
+    expected = march_rays_reference(origins, directions, t_near, t_far, step, steps, grid, offsets)
+    got = march_rays(origins, directions, t_near, t_far, step, 1024, grid, offsets)
+    assert len(expected.ray_indices) > 50_000
+    assert torch.equal(got.ray_indices, expected.ray_indices)
+    assert torch.equal(got.t_starts, expected.t_starts)
+
+
 def test_aabb_clipping_against_brute_force():
     rng = np.random.default_rng(0)
     aabb = torch.tensor([[-0.2, -0.1, 0.0], [0.3, 0.25, 0.4]], dtype=torch.float64)
@@ -796,6 +846,16 @@ def test_the_float32_mlp_kernel_against_float64(kernel: str):
         without_x = ext.mlp_backward_f32(x, weights, upstream, False, kernel)
         assert without_x[0] is None and all(torch.equal(a, b) for a, b in zip(without_x[1:], grad_weights))
         got = [ext.mlp_forward_f32(x, weights, kernel), grad_x, *grad_weights]
+        # the forward that keeps its hidden layers, and the backward that reads them: the same bits
+        kept_out, *kept = ext.mlp_forward_f32_keeping(x, weights, kernel)
+        assert len(kept) == len(weights) - 1 and all(len(h) == -(-rows // 8) * 8 for h in kept)
+        h = x.double()
+        for w, hidden in zip(weights[:-1], kept):  # each a layer's ReLU output, zero-padded
+            h = torch.relu(h @ w.double().T)
+            assert torch.allclose(hidden[:rows, :w.shape[0]].double(), h, atol=1e-5) and not hidden[rows:].any()
+            assert not hidden[:, w.shape[0]:].any()
+        from_kept = ext.mlp_backward_f32(x, weights, upstream, True, kernel, kept)
+        assert torch.equal(kept_out, got[0]) and all(torch.equal(a, b) for a, b in zip(from_kept, got[1:])), (widths, rows)
         for g, e in zip(got, [out.detach(), leaf.grad] + [w.grad for w in exact]):
             assert g.dtype == torch.float32 and g.shape == e.shape
             assert float((g.double() - e).norm() / e.norm()) <= 1e-5, (widths, rows)
@@ -810,6 +870,10 @@ def test_the_float32_mlp_kernel_against_float64(kernel: str):
         ext.mlp_forward_f32(torch.zeros(3, 65), [torch.zeros(4, 65)], kernel)
     with pytest.raises(RuntimeError, match="takes 5 inputs"):
         ext.mlp_forward_f32(torch.zeros(3, 4), [torch.zeros(4, 5)], kernel)
+    weights = [torch.randn(64, 32), torch.randn(16, 64)]
+    _, kept = ext.mlp_forward_f32_keeping(torch.zeros(9, 32), weights, kernel)
+    with pytest.raises(RuntimeError, match="forward_f32_keeping's for this x"):  # kept from 9 rows, not 20
+        ext.mlp_backward_f32(torch.zeros(20, 32), weights, torch.zeros(20, 16), True, kernel, [kept])
 
 
 def test_the_amx_mlp_on_odd_shapes_and_row_counts():

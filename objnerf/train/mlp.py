@@ -26,7 +26,8 @@ In float32, on CPUs without AMX, ``float32_kernel="avx512"`` or ``"avx2"`` runs
 ``csrc/mlp_f32.cpp``: the same block-at-a-time design with AVX-512 or AVX2 products (the same
 sums in the same order, so the same bits; the tests check it where both build), nothing rounded
 beyond float32 (the sums run in another order than torch's, so the
-last bits differ from the plain path's).
+last bits differ from the plain path's). A forward with grad keeps its hidden layers for the
+backward there (float32 products cost more than reading them back; the same bits either way).
 
 >>> torch.manual_seed(0) and None
 >>> mlp = BiasFreeMLP([4, 8, 2], compute_dtype=torch.float64)
@@ -191,24 +192,32 @@ def fused_forward(kernel: str, inputs: list[torch.Tensor], weights: list[torch.T
 
 class _FusedMLPFunction(torch.autograd.Function):
     """Inputs: the kernel (``amx``, ``avx512`` or ``avx2``), ``reuse`` (this very forward, made earlier
-    without grad), the number of input blocks, the blocks, the weights (float32 masters; the AMX
-    kernel takes them in bfloat16)."""
+    without grad), ``keep`` (whether a float32 forward keeps its hidden layers for the backward,
+    which then reads them instead of computing them again: the same bits, fewer products; the
+    caller sets it when a backward may follow), the number of input blocks, the blocks, the
+    weights (float32 masters; the AMX kernel takes them in bfloat16)."""
 
     @staticmethod
-    def forward(ctx, kernel, reuse, n_inputs, *tensors):
+    def forward(ctx, kernel, reuse, keep, n_inputs, *tensors):
         from objnerf.train import fused
 
         ext = fused.extension()
         inputs = list(tensors[:n_inputs])
         x = _side_by_side(inputs)
+        kept: list[torch.Tensor] = []
         if kernel == "amx":
             weights = [w.to(torch.bfloat16) for w in tensors[n_inputs:]]
             out = reuse.output if reuse is not None else ext.mlp_forward(x, weights)
         else:
             weights = [w.float().contiguous() for w in tensors[n_inputs:]]
-            out = reuse.output if reuse is not None else ext.mlp_forward_f32(x, weights, kernel)
-        ctx.save_for_backward(x, *weights)
-        ctx.kernel = kernel
+            if reuse is not None:
+                out = reuse.output
+            elif keep:
+                out, *kept = ext.mlp_forward_f32_keeping(x, weights, kernel)
+            else:
+                out = ext.mlp_forward_f32(x, weights, kernel)
+        ctx.save_for_backward(x, *weights, *kept)
+        ctx.kernel, ctx.n_weights = kernel, len(weights)
         ctx.input_blocks = [(t.shape[1], t.dtype) for t in inputs]
         return out
 
@@ -217,18 +226,20 @@ class _FusedMLPFunction(torch.autograd.Function):
         from objnerf.train import fused
 
         ext = fused.extension()
-        x, *weights = ctx.saved_tensors
-        input_needs_grad = ctx.needs_input_grad[3:3 + len(ctx.input_blocks)]
+        x, *rest = ctx.saved_tensors
+        weights, kept = rest[:ctx.n_weights], rest[ctx.n_weights:]
+        input_needs_grad = ctx.needs_input_grad[4:4 + len(ctx.input_blocks)]
         want_input_grad = any(input_needs_grad)
         if ctx.kernel == "amx":
             grad_x, *grad_weights = ext.mlp_backward(x, weights, grad_out.float().contiguous(), want_input_grad)
         else:
-            grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, grad_out.float().contiguous(), want_input_grad, ctx.kernel)
+            grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, grad_out.float().contiguous(), want_input_grad, ctx.kernel,
+                                                         kept)
         grad_inputs, column = [], 0
         for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
             grad_inputs.append(grad_x[:, column:column + width].to(dtype) if needed else None)
             column += width
-        return (None, None, None, *grad_inputs, *grad_weights)
+        return (None, None, None, None, *grad_inputs, *grad_weights)
 
 
 class _BiasFreeMLPFunction(torch.autograd.Function):
@@ -344,5 +355,5 @@ class BiasFreeMLP(nn.Sequential):
         if reuse is not None and len(reuse.output) != len(inputs[0]):
             raise ValueError(f"reused activations have {len(reuse.output)} rows, the input {len(inputs[0])}")
         if kernel is not None:
-            return _FusedMLPFunction.apply(kernel, reuse, len(inputs), *inputs, *self.weights())
+            return _FusedMLPFunction.apply(kernel, reuse, torch.is_grad_enabled(), len(inputs), *inputs, *self.weights())
         return _BiasFreeMLPFunction.apply(self.compute_dtype, reuse, len(inputs), *inputs, *self.weights())

@@ -9,9 +9,11 @@
 // runs a ReLU-mask pass; on a 2-core AVX-512 Xeon without AMX the products and ReLU passes were
 // 38 % of a training step (docs/performance.md, ninth round). Here a block of BLOCK rows goes
 // through every layer while it is in L1/L2, with the ReLU applied to each result as it leaves
-// the registers; the backward computes the block's hidden layers again from the input instead of
-// keeping them (as csrc/mlp.cpp does), so memory sees only the input, the output and their
-// gradients.
+// the registers. The backward either computes the block's hidden layers again from the input (as
+// csrc/mlp.cpp does on AMX, where products are cheap), or, given the hidden layers that
+// mlp_forward_f32_keeping kept (N x 64 floats a layer), reads them: in float32 recomputing them
+// was about a quarter of the backward's products, dearer than reading them back from memory
+// (docs/performance.md, eighteenth round). Both give the same bits.
 //
 // Every product is C (M x N) (+)= A (M x K) B (K x N), B row-major with N a multiple of 16 (at
 // most 64), A read through strides, so the same register-blocked loop serves
@@ -211,23 +213,33 @@ void load_rows(const float* src, int width, int64_t row0, int rows, int padded, 
 
 int rounded_rows(int rows) { return (rows + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE; }
 
-// h_0 .. h_{L-1} of the block (the last layer's product too, into b.z, unless `backward`)
+// Where layer l's input h_l of the block starting at row0 lives: h_0 (the input, padded) in the
+// block's buffer; the hidden layers in `kept` (the N8 x padded rows of each, N8 the rows rounded
+// up to 8) when it is given, else in the block's buffers.
+inline float* hidden_of(Buffers& b, float* const* kept, int l, int64_t row0, const Shapes& s) {
+  return l > 0 && kept != nullptr ? kept[l - 1] + row0 * s.padded[l] : b.hidden[l].data();
+}
+
+// h_0 .. h_{L-1} of the block (into `kept` where given), and the last layer's product into b.z
+// unless `backward`
 template <class Kernel>
 void forward_block(const float* x, int64_t row0, int rows, const Shapes& s, const std::vector<PaddedLayer>& layers, Buffers& b,
-                   bool backward) {
+                   float* const* kept, bool backward) {
   const int L = static_cast<int>(layers.size());
   load_rows(x, s.width[0], row0, rows, s.padded[0], b.hidden[0].data());
   const int m = rounded_rows(rows);
   for (int l = 0; l < L; ++l) {
     if (l == L - 1 && backward) break;
-    float* out = l < L - 1 ? b.hidden[l + 1].data() : b.z.data();
-    Kernel::product(m, s.padded[l + 1], s.padded[l], b.hidden[l].data(), s.padded[l], 1, layers[l].transposed.data(), out, false,
-                    l < L - 1);
+    float* out = l < L - 1 ? hidden_of(b, kept, l + 1, row0, s) : b.z.data();
+    Kernel::product(m, s.padded[l + 1], s.padded[l], hidden_of(b, kept, l, row0, s), s.padded[l], 1,
+                    layers[l].transposed.data(), out, false, l < L - 1);
   }
 }
 
+// The output (n x out) of the n rows of xp; with `kept`, every hidden layer into it as well
 template <class Kernel>
-void forward_rows(const float* xp, int64_t n, const Shapes& s, const std::vector<PaddedLayer>& layers, float* op) {
+void forward_rows(const float* xp, int64_t n, const Shapes& s, const std::vector<PaddedLayer>& layers, float* op,
+                  float* const* kept) {
   const int n_out = s.width.back(), n_out_padded = s.padded.back();
   const int64_t blocks = (n + BLOCK - 1) / BLOCK;
 #pragma omp parallel if (blocks > 1)
@@ -237,16 +249,17 @@ void forward_rows(const float* xp, int64_t n, const Shapes& s, const std::vector
     for (int64_t block = 0; block < blocks; ++block) {
       const int64_t row0 = block * BLOCK;
       const int rows = static_cast<int>(std::min<int64_t>(BLOCK, n - row0));
-      forward_block<Kernel>(xp, row0, rows, s, layers, b, false);
+      forward_block<Kernel>(xp, row0, rows, s, layers, b, kept, false);
       for (int r = 0; r < rows; ++r) std::memcpy(op + (row0 + r) * n_out, b.z.data() + r * n_out_padded, n_out * sizeof(float));
     }
   }
 }
 
 // the block's gradients: the weights' into dw (accumulated), the input's into gxp unless null
+// the hidden layers from `kept` where given (mlp_forward_f32_keeping's), else computed again
 template <class Kernel>
 void backward_rows(const float* xp, const float* gp, int64_t n, const Shapes& s, const std::vector<PaddedLayer>& layers,
-                   float* gxp, objnerf_mlp::ThreadGradients& partial) {
+                   float* const* kept, float* gxp, objnerf_mlp::ThreadGradients& partial) {
   const int L = static_cast<int>(layers.size());
   const int64_t blocks = (n + BLOCK - 1) / BLOCK;
 #pragma omp parallel num_threads(static_cast<int>(partial.size()))
@@ -258,17 +271,22 @@ void backward_rows(const float* xp, const float* gp, int64_t n, const Shapes& s,
       const int64_t row0 = block * BLOCK;
       const int rows = static_cast<int>(std::min<int64_t>(BLOCK, n - row0));
       const int m = rounded_rows(rows);
-      forward_block<Kernel>(xp, row0, rows, s, layers, b, true);
+      if (kept != nullptr) {
+        load_rows(xp, s.width[0], row0, rows, s.padded[0], b.hidden[0].data());
+      } else {
+        forward_block<Kernel>(xp, row0, rows, s, layers, b, nullptr, true);
+      }
       load_rows(gp, s.width[L], row0, rows, s.padded[L], b.g.data());
       for (int l = L - 1; l >= 0; --l) {
         const int in = s.padded[l], out = s.padded[l + 1];
         // dLoss/dW_l += g^T h_{l-1}: A(o, r) = g[r][o], contracted over the block's rows
-        Kernel::product(out, in, rows, b.g.data(), 1, out, b.hidden[l].data(), dw[l].data(), true, false);
+        const float* h = hidden_of(b, kept, l, row0, s);
+        Kernel::product(out, in, rows, b.g.data(), 1, out, h, dw[l].data(), true, false);
         if (l == 0 && gxp == nullptr) break;
         // the gradient flowing into the layer: g W_l (rows x in), then the ReLU's mask h > 0
         Kernel::product(m, in, out, b.g.data(), out, 1, layers[l].plain.data(), b.z.data(), false, false);
         if (l > 0) {
-          Kernel::relu_mask(b.hidden[l].data(), b.z.data(), b.g.data(), m * in);
+          Kernel::relu_mask(h, b.z.data(), b.g.data(), m * in);
         } else {
           for (int r = 0; r < rows; ++r)
             std::memcpy(gxp + (row0 + r) * s.width[0], b.z.data() + r * in, s.width[0] * sizeof(float));
@@ -300,35 +318,76 @@ std::vector<std::string> mlp_f32_kernels_built() {
   return built;
 }
 
-// The MLP's output (N x out) for x (N x in) and weights (out x in each), all float32.
-torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel) {
+// The hidden layers' tensors a forward keeps: h_1 .. h_{L-1}, each N8 x padded width (N8: the
+// rows rounded up to 8; the rows past N are zeros)
+std::vector<torch::Tensor> kept_hidden_layers(int64_t n, const Shapes& s, const torch::TensorOptions& options) {
+  std::vector<torch::Tensor> kept;
+  const int64_t rows = (n + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE;
+  for (size_t l = 1; l + 1 < s.padded.size(); ++l) kept.push_back(torch::empty({rows, s.padded[l]}, options));
+  return kept;
+}
+
+std::vector<float*> pointers_of(std::vector<torch::Tensor>& kept) {
+  std::vector<float*> pointers;
+  for (auto& t : kept) pointers.push_back(t.data_ptr<float>());
+  return pointers;
+}
+
+torch::Tensor forward_f32(torch::Tensor x, const std::vector<torch::Tensor>& weights, const std::string& kernel,
+                          std::vector<torch::Tensor>* kept) {
   const Shapes s = check_shapes(x, weights);
   check_kernel(kernel);
   x = x.contiguous();
   const int64_t n = x.size(0);
   auto out = torch::empty({n, s.width.back()}, x.options());
+  if (kept != nullptr) *kept = kept_hidden_layers(n, s, x.options());
 #ifdef OBJNERF_VECTOR_MLP
   const auto layers = pad_all(weights, s);
+  std::vector<float*> kept_pointers = kept != nullptr ? pointers_of(*kept) : std::vector<float*>();
+  float* const* kp = kept != nullptr ? kept_pointers.data() : nullptr;
 #ifdef OBJNERF_AVX512_MLP
-  if (kernel == "avx512") forward_rows<Avx512>(x.data_ptr<float>(), n, s, layers, out.data_ptr<float>());
+  if (kernel == "avx512") forward_rows<Avx512>(x.data_ptr<float>(), n, s, layers, out.data_ptr<float>(), kp);
 #endif
 #ifdef OBJNERF_AVX2_MLP
-  if (kernel == "avx2") forward_rows<Avx2>(x.data_ptr<float>(), n, s, layers, out.data_ptr<float>());
+  if (kernel == "avx2") forward_rows<Avx2>(x.data_ptr<float>(), n, s, layers, out.data_ptr<float>(), kp);
 #endif
 #endif
   return out;
 }
 
+// The MLP's output (N x out) for x (N x in) and weights (out x in each), all float32.
+torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel) {
+  return forward_f32(x, weights, kernel, nullptr);
+}
+
+// [the output, then the hidden layers h_1 .. h_{L-1} (N8 x padded width each) for
+// mlp_backward_f32's `kept`]
+std::vector<torch::Tensor> mlp_forward_f32_keeping(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel) {
+  std::vector<torch::Tensor> kept;
+  auto out = forward_f32(x, weights, kernel, &kept);
+  kept.insert(kept.begin(), out);
+  return kept;
+}
+
 // [the input's gradient (N x in; empty unless want_input_grad), each weight's gradient (out x in)]
-// for the output's gradient grad_out (N x out), all float32.
+// for the output's gradient grad_out (N x out), all float32. kept: the forward's hidden layers
+// (mlp_forward_f32_keeping) of this very x and these weights, or empty to compute them again.
 std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
-                                            bool want_input_grad, std::string kernel) {
+                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept) {
   const Shapes s = check_shapes(x, weights);
   check_kernel(kernel);
   objnerf_mlp::check_grad_out(grad_out, x, s, "mlp_f32");
+  const int64_t n = x.size(0);
+  if (!kept.empty()) {
+    TORCH_CHECK(kept.size() + 2 == s.padded.size(), "mlp_f32: kept must hold the ", s.padded.size() - 2, " hidden layers");
+    for (size_t l = 0; l < kept.size(); ++l) {
+      TORCH_CHECK(kept[l].scalar_type() == torch::kFloat32 && kept[l].is_contiguous() && kept[l].dim() == 2 &&
+                      kept[l].size(0) == (n + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE && kept[l].size(1) == s.padded[l + 1],
+                  "mlp_f32: kept hidden layers must be mlp_forward_f32_keeping's for this x");
+    }
+  }
   x = x.contiguous();
   grad_out = grad_out.contiguous();
-  const int64_t n = x.size(0);
   auto grad_x = want_input_grad ? torch::empty({n, s.width[0]}, x.options()) : torch::Tensor();
   std::vector<torch::Tensor> result{grad_x};
 #ifdef OBJNERF_VECTOR_MLP
@@ -337,11 +396,13 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
   objnerf_mlp::ThreadGradients partial(threads);  // summed in thread order: deterministic
   const float *xp = x.data_ptr<float>(), *gp = grad_out.data_ptr<float>();
   float* gxp = want_input_grad ? grad_x.data_ptr<float>() : nullptr;
+  std::vector<float*> kept_pointers = pointers_of(kept);
+  float* const* kp = kept.empty() ? nullptr : kept_pointers.data();
 #ifdef OBJNERF_AVX512_MLP
-  if (kernel == "avx512") backward_rows<Avx512>(xp, gp, n, s, layers, gxp, partial);
+  if (kernel == "avx512") backward_rows<Avx512>(xp, gp, n, s, layers, kp, gxp, partial);
 #endif
 #ifdef OBJNERF_AVX2_MLP
-  if (kernel == "avx2") backward_rows<Avx2>(xp, gp, n, s, layers, gxp, partial);
+  if (kernel == "avx2") backward_rows<Avx2>(xp, gp, n, s, layers, kp, gxp, partial);
 #endif
   objnerf_mlp::append_weight_gradients(partial, s, x.options(), result);
 #endif

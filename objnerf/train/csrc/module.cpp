@@ -37,8 +37,9 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor x, std::vector<torch::Tens
                                         bool want_input_grad);
 std::vector<std::string> mlp_f32_kernels_built();
 torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
+std::vector<torch::Tensor> mlp_forward_f32_keeping(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
 std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
-                                            bool want_input_grad, std::string kernel);
+                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
@@ -63,8 +64,14 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_f32_kernels", &mlp_f32_kernels_built, "the fused float32 MLP kernels compiled in, fastest first ('avx512', 'avx2')");
   m.def("mlp_forward_f32", &mlp_forward_f32, "bias-free ReLU MLP forward in float32 (AVX-512 or AVX2), a block of rows at a time",
         py::arg("x"), py::arg("weights"), py::arg("kernel"));
-  m.def("mlp_backward_f32", &mlp_backward_f32, "its backward: [input gradient or empty, weight gradients], float32",
-        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"), py::arg("kernel"));
+  m.def("mlp_forward_f32_keeping", &mlp_forward_f32_keeping,
+        "the same forward, keeping its hidden layers for the backward: [output, h_1, ..., h_{L-1}]", py::arg("x"),
+        py::arg("weights"), py::arg("kernel"));
+  m.def("mlp_backward_f32", &mlp_backward_f32,
+        "its backward: [input gradient or empty, weight gradients], float32; kept: mlp_forward_f32_keeping's hidden "
+        "layers, or empty to compute them again",
+        py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"), py::arg("kernel"),
+        py::arg("kept") = std::vector<torch::Tensor>());
   m.def("density_in_rounds", &density_in_rounds,
         "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP) and its keep rule: "
         "[kept features, kept outputs, kept rows, evaluated]",
