@@ -82,7 +82,7 @@ occupancy_refresh_unoccupied_share: 0.25
 occupancy_decay: 0.95         # Instant-NGP: each update decays a cell's density estimate by this
 occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacity over one step exceeds this
 mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs
-checkpoint_every: 250
+checkpoint_every: 500      # steps between checkpoints (each ~0.3 s and 200 MB at the default field: 3 in a 2000-step run)
 device: auto             # auto: cuda when available, else cpu
 kernels: auto            # auto = the fused CPU kernels (hash encoding, ray marcher) where they build, MLPs in bfloat16 where the CPU has AMX, else in float32 through the fused AVX-512 kernel; fused = the same, the kernels required; reference = plain float32 PyTorch
 threads: 0               # CPU threads for torch and the fused kernels; 0 = every core (the workflow passes its job's threads)

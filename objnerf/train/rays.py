@@ -116,6 +116,10 @@ class PoseCorrection(nn.Module):
         self.twist = nn.Parameter(torch.zeros(initial_c2w.shape[0], 6), requires_grad=learnable)
 
     def forward(self, camera_indices: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.twist.requires_grad and not bool(self.twist.any()):
+            # fixed zero twists: exp(0) is the identity exactly, so the product would give the
+            # initial poses (up to the sign of a zero); skip the exponentials and products
+            return self.initial if camera_indices is None else self.initial.index_select(0, camera_indices)
         if camera_indices is None:
             return self.initial @ se3_exp(self.twist)
         return self.initial[camera_indices] @ se3_exp(self.twist[camera_indices])

@@ -236,9 +236,9 @@ class Trainer:
         cfg = self.cfg.train
         n_rays = self.rays_per_step
         pick, ray_weights = self.draw_rays(n_rays)
-        camera = self.pool.camera[pick]
+        camera = self.pool.camera.index_select(0, pick)
         c2w = self.poses()[camera]
-        dirs = camera_directions(self.pool.u[pick], self.pool.v[pick], self.intrinsics.fl_x, self.intrinsics.fl_y,
+        dirs = camera_directions(self.pool.u.index_select(0, pick), self.pool.v.index_select(0, pick), self.intrinsics.fl_x, self.intrinsics.fl_y,
                                  self.intrinsics.cx, self.intrinsics.cy)
         origins, directions, cos_theta = world_rays(c2w, dirs)
         t_near, t_far = intersect_aabb(origins, directions, self.field.aabb)
@@ -246,10 +246,11 @@ class Trainer:
         background = torch.rand(n_rays, 3, generator=self.generator).to(self.device)
         jitter = torch.rand(n_rays, generator=self.generator).to(self.device)
         rays = hits.nonzero(as_tuple=True)[0]
-        hit = pick.index_select(0, rays)  # index_select: several times faster here than indexing
+        every_ray_hits = len(rays) == n_rays  # the pool's rays meet the box: unless poses moved, all of them
+        hit = pick if every_ray_hits else pick.index_select(0, rays)  # index_select: several times faster here than indexing
 
         def of_hits(values: torch.Tensor) -> torch.Tensor:
-            return values.index_select(0, rays)
+            return values if every_ray_hits else values.index_select(0, rays)
 
         out = render_rays(self.field, of_hits(origins), of_hits(directions), of_hits(t_near), of_hits(t_far), self.grid,
                           self.march_step(), self.setup.max_samples, of_hits(background), of_hits(jitter),
