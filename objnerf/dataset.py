@@ -315,7 +315,9 @@ def validate_files(dataset: Dataset, file: Path) -> None:
             ids = io.read_instances(path)
             if ids.shape != (height, width):
                 raise DatasetError(path, f"instance map is {ids.shape[1]}x{ids.shape[0]}, but {file} says w={width}, h={height}")
-            undeclared = np.setdiff1d(np.unique(ids), declared)
+            # the ids present by counting, not sorting: np.unique sorted every map (0.5 s of a
+            # 150-view job's start)
+            undeclared = np.setdiff1d(np.flatnonzero(np.bincount(ids.ravel())), declared)
             if undeclared.size:
                 raise DatasetError(path, f"instance ids {undeclared.tolist()} are not declared in {file} objects (declared: {declared[1:].tolist()})")
 

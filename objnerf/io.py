@@ -44,7 +44,7 @@ def read_rgb(path: Path) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ObjnerfError(path, "cannot be read as an image")
-    return np.ascontiguousarray(image[:, :, ::-1])
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)  # the channels reversed, several times faster than numpy's copy
 
 
 def write_rgb(path: Path, rgb: np.ndarray) -> None:
