@@ -8,6 +8,10 @@ then times 40: every process takes the same steps (the same rays and samples), s
 kernels differ. Prints each build's median milliseconds a step and the median difference within
 a round.
 
+``python tools/build_ab.py backward DATASET STATE OTHER_SO THREADS ROUNDS``: as ``late``, but
+times the encoding's backward with the tables' Adam step alone (``backward_adam``), 30 calls on
+the inputs of the 11th step's call, each on fresh copies of the tables and moments.
+
 ``python tools/build_ab.py schedule DATASET OTHER_SO ROUNDS``: the same with whole runs of the
 cup's default schedule from the start (the seconds of its steps), and whether every run's field
 ends bit for bit the same.
@@ -75,23 +79,53 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
 
     if build != THIS_BUILD:
         use_build(build)
-    if mode == "late":
+    if mode in ("late", "backward"):
         provenance.set_threads(int(args[2]))
     cfg = compose("train", [f"data={args[0]}", "object=cup", "out_dir=/nonexistent"])
     run = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    if mode == "late":
+    if mode in ("late", "backward"):
         run.load(torch.load(args[1], weights_only=False))
         for _ in range(10):
             run.train_step()
-        steps = 40
-    else:
-        steps = cfg.train.steps
+    if mode == "backward":
+        return time_backward_adam(run)
+    steps = 40 if mode == "late" else cfg.train.steps
     start = time.perf_counter()
     for _ in range(steps):
         run.train_step()
     seconds = time.perf_counter() - start
     digest = hashlib.sha256(b"".join(t.numpy().tobytes() for t in run.field.state_dict().values())).hexdigest()
     return {"ms_a_step": 1000 * seconds / steps, "seconds": seconds, "field": digest}
+
+
+def time_backward_adam(run) -> dict:
+    """Median milliseconds of ``backward_adam`` on the next step's inputs (worker, ``backward``)."""
+    import torch
+
+    from objnerf.train import fused
+
+    module, recorded = fused.extension(), []
+
+    class Recording:
+        def __getattr__(self, name):
+            return getattr(module, name)
+
+        def backward_adam(self, *args):
+            recorded.append([a.clone() if isinstance(a, torch.Tensor) else a for a in args])
+            return module.backward_adam(*args)
+
+    fused.extension = lambda: Recording()
+    run.train_step()
+    fused.extension = lambda: module
+    args = recorded[0]
+    times = []
+    for _ in range(30):
+        fresh = [a.clone() if isinstance(a, torch.Tensor) else a for a in args]  # tables and moments stepped in place
+        start = time.perf_counter()
+        module.backward_adam(*fresh)
+        times.append(time.perf_counter() - start)
+    digest = hashlib.sha256(b"".join(a.numpy().tobytes() for a in fresh if isinstance(a, torch.Tensor))).hexdigest()
+    return {"ms_a_step": 1000 * statistics.median(times), "seconds": sum(times), "field": digest}
 
 
 def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
@@ -103,8 +137,8 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
             if out.returncode:
                 sys.exit(f"build_ab: a {labels[build]} process failed:\n{out.stderr[-2000:]}")
             results[build].append(json.loads(out.stdout.strip().splitlines()[-1]))
-    key = "ms_a_step" if mode == "late" else "seconds"
-    unit = "ms a step" if mode == "late" else "s for the schedule"
+    key = "seconds" if mode == "schedule" else "ms_a_step"
+    unit = {"late": "ms a step", "backward": "ms a call", "schedule": "s for the schedule"}[mode]
     for build, label in labels.items():
         values = [r[key] for r in results[build]]
         print(f"{label}: {statistics.median(values):.2f} {unit} (each process: {' '.join(f'{v:.2f}' for v in values)})")
@@ -112,15 +146,16 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
     print(f"this build minus the other, round by round: median {statistics.median(paired):+.2f} "
           f"({sum(d < 0 for d in paired)} of {len(paired)} rounds faster)")
     fields = {r["field"] for rs in results.values() for r in rs}
-    print("every process's field bit for bit the same:", len(fields) == 1)
+    what = "tables and moments after the call" if mode == "backward" else "field"
+    print(f"every process's {what} bit for bit the same:", len(fields) == 1)
 
 
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     if len(sys.argv) >= 4 and sys.argv[1] == "worker":
         print(json.dumps(worker(sys.argv[2], sys.argv[3], sys.argv[4:])))
-    elif len(sys.argv) == 7 and sys.argv[1] == "late":
-        compare("late", sys.argv[4], int(sys.argv[6]), [sys.argv[2], sys.argv[3], sys.argv[5]])
+    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward"):
+        compare(sys.argv[1], sys.argv[4], int(sys.argv[6]), [sys.argv[2], sys.argv[3], sys.argv[5]])
     elif len(sys.argv) == 5 and sys.argv[1] == "schedule":
         compare("schedule", sys.argv[3], int(sys.argv[4]), [sys.argv[2]])
     else:
