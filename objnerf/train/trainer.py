@@ -238,16 +238,17 @@ class Trainer:
         pick, ray_weights = self.draw_rays(n_rays)
         camera = self.pool.camera.index_select(0, pick)
         c2w = self.poses()[camera]
-        dirs = camera_directions(self.pool.u.index_select(0, pick), self.pool.v.index_select(0, pick), self.intrinsics.fl_x, self.intrinsics.fl_y,
-                                 self.intrinsics.cx, self.intrinsics.cy)
+        dirs = camera_directions(self.pool.u.index_select(0, pick), self.pool.v.index_select(0, pick),
+                                 self.intrinsics.fl_x, self.intrinsics.fl_y, self.intrinsics.cx, self.intrinsics.cy)
         origins, directions, cos_theta = world_rays(c2w, dirs)
         t_near, t_far = intersect_aabb(origins, directions, self.field.aabb)
         hits = torch.isfinite(t_near)  # corrected poses can swing a ray off the box
         background = torch.rand(n_rays, 3, generator=self.generator).to(self.device)
         jitter = torch.rand(n_rays, generator=self.generator).to(self.device)
         rays = hits.nonzero(as_tuple=True)[0]
-        every_ray_hits = len(rays) == n_rays  # the pool's rays meet the box: unless poses moved, all of them
-        hit = pick if every_ray_hits else pick.index_select(0, rays)  # index_select: several times faster here than indexing
+        every_ray_hits = len(rays) == n_rays  # the pool's rays meet the box: all of them unless poses moved
+        # index_select: several times faster here than indexing
+        hit = pick if every_ray_hits else pick.index_select(0, rays)
 
         def of_hits(values: torch.Tensor) -> torch.Tensor:
             return values if every_ray_hits else values.index_select(0, rays)
