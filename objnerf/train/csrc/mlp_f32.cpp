@@ -50,6 +50,9 @@ namespace {
 
 constexpr int BLOCK = 64;  // rows a block: its activations (~50 kB a thread) stay in L2
 constexpr int ROW_GRANULE = 8;  // a block's row count is rounded up to this: every M below is a multiple of 8
+// rows rounded up to ROW_GRANULE (a block's, or a whole input's: the kept hidden layers' rows)
+template <class Int>
+Int rounded_rows(Int rows) { return (rows + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE; }
 
 using objnerf_mlp::Lines;
 using objnerf_mlp::MAX_WIDTH;
@@ -211,8 +214,6 @@ void load_rows(const float* src, int width, int64_t row0, int rows, int padded, 
   for (int r = 0; r < rows; ++r) std::memcpy(dst + r * padded, src + (row0 + r) * width, sizeof(float) * width);
 }
 
-int rounded_rows(int rows) { return (rows + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE; }
-
 // Where layer l's input h_l of the block starting at row0 lives: h_0 (the input, padded) in the
 // block's buffer; the hidden layers in `kept` (the N8 x padded rows of each, N8 the rows rounded
 // up to 8) when it is given, else in the block's buffers.
@@ -322,7 +323,7 @@ std::vector<std::string> mlp_f32_kernels_built() {
 // rows rounded up to 8; the rows past N are zeros)
 std::vector<torch::Tensor> kept_hidden_layers(int64_t n, const Shapes& s, const torch::TensorOptions& options) {
   std::vector<torch::Tensor> kept;
-  const int64_t rows = (n + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE;
+  const int64_t rows = rounded_rows(n);
   for (size_t l = 1; l + 1 < s.padded.size(); ++l) kept.push_back(torch::empty({rows, s.padded[l]}, options));
   return kept;
 }
@@ -382,7 +383,7 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
     TORCH_CHECK(kept.size() + 2 == s.padded.size(), "mlp_f32: kept must hold the ", s.padded.size() - 2, " hidden layers");
     for (size_t l = 0; l < kept.size(); ++l) {
       TORCH_CHECK(kept[l].scalar_type() == torch::kFloat32 && kept[l].is_contiguous() && kept[l].dim() == 2 &&
-                      kept[l].size(0) == (n + ROW_GRANULE - 1) / ROW_GRANULE * ROW_GRANULE && kept[l].size(1) == s.padded[l + 1],
+                      kept[l].size(0) == rounded_rows(n) && kept[l].size(1) == s.padded[l + 1],
                   "mlp_f32: kept hidden layers must be mlp_forward_f32_keeping's for this x");
     }
   }
