@@ -521,6 +521,44 @@ def test_a_view_renders_the_same_with_early_termination_in_rounds(cup_close: Pat
             np.testing.assert_array_equal(getattr(view, name), getattr(one_pass, name), err_msg=name)
 
 
+def test_a_view_renders_the_same_in_its_box_window_as_over_the_whole_image(cup_close: Path, tmp_path: Path):
+    """Evaluation casts rays only in the pixels that can meet the field's box
+    (``data.box_window``); every pixel of the view is what casting every pixel's ray gives, bit for
+    bit, with the box in view, cut by the image's edges, around the camera and behind it."""
+    from objnerf.train.evaluate import render_view
+    from objnerf.train.trainer import Trainer, prepare
+
+    cfg = compose("train", [f"data={cup_close}", "object=cup", f"out_dir={tmp_path / 'run'}", *SMALL_TRAIN])
+    setup = prepare(cfg)
+    trainer = Trainer(cfg, setup, torch.device("cpu"))
+    for _ in range(20):
+        trainer.train_step()
+    base = setup.train_frames[0].transform_matrix
+    centre = trainer.field.aabb.mean(dim=0).double().numpy()
+    half = (trainer.field.aabb[1] - trainer.field.aabb[0]).double().numpy() / 2
+
+    def moved(sideways: float, up: float) -> np.ndarray:  # along the camera's own x and y axes
+        c2w = base.copy()
+        c2w[:3, 3] += sideways * base[:3, 0] + up * base[:3, 1]
+        return c2w
+
+    inside = base.copy()
+    inside[:3, 3] = centre + 0.5 * half
+    behind = base.copy()  # the camera looks along its -z axis: the box behind it
+    behind[:3, 3] = centre - 4 * np.abs(half).max() * base[:3, 2]
+    poses = {"in view": base, "cut by an edge": moved(0.12, 0.0), "cut by a corner": moved(-0.1, 0.08),
+             "inside the box": inside, "behind the camera": behind}
+    rendered_any = 0
+    for name, c2w in poses.items():
+        views = [render_view(trainer.field, trainer.grid, torch.from_numpy(c2w).float(), setup.dataset.intrinsics,
+                             setup.step, setup.max_samples, cfg.train.early_stop_transmittance, chunk=512,
+                             whole_image=whole) for whole in (True, False)]
+        for field in ("colour", "opacity", "depth_z", "depth_z_unnormalised"):
+            np.testing.assert_array_equal(getattr(views[1], field), getattr(views[0], field), err_msg=f"{name}: {field}")
+        rendered_any += int((views[0].opacity > 0.01).any())
+    assert rendered_any >= 3, "most of these views see the field"
+
+
 def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
     """Killed at step 60 (a checkpoint on disk), the rerun resumes and ends where an
     uninterrupted run ends: the same renders to float tolerance."""

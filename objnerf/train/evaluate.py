@@ -33,6 +33,7 @@ from tqdm import tqdm
 from objnerf import io, metrics
 from objnerf.dataset import Dataset, Frame, Intrinsics, SceneObject
 from objnerf.poses.metrics import aligned_pose_error_summary, pose_error_summary
+from objnerf.train.data import box_window
 from objnerf.train.field import ObjectField
 from objnerf.train.rays import camera_directions, intersect_aabb, se3_exp, world_rays
 from objnerf.train.render import ROUNDS_BELOW_KEPT_SHARE, OccupancyGrid, render_rays
@@ -52,25 +53,36 @@ class RenderedView:
 @torch.no_grad()
 def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intrinsics: Intrinsics,
                 step: float, max_samples: int, early_stop_transmittance: float, chunk: int = 8192,
-                in_rounds: bool | None = None) -> RenderedView:
+                in_rounds: bool | None = None, whole_image: bool = False) -> RenderedView:
     """Every pixel of one view, ``chunk`` rays at a time. ``in_rounds``: whether early
     termination evaluates in rounds (``render.terminate_early_in_rounds``: the same samples kept,
     fewer evaluated; a trained field keeps about a third of its marched samples, and the bench's
     cup renders its views in 30 to 40 % less time); None decides as training does, each chunk by
     the one before: in rounds after a chunk that kept under ``ROUNDS_BELOW_KEPT_SHARE`` of its
-    marched samples."""
+    marched samples.
+
+    Rays are cast only in the window of pixels that can meet the field's box
+    (:func:`~objnerf.train.data.box_window`); every other pixel renders nothing, as its ray
+    would miss the box. ``whole_image``: cast every pixel's ray (the same view: a test checks).
+    """
     device = field.aabb.device
     h, w = intrinsics.h, intrinsics.w
-    v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32),
-                          torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
-    dirs = camera_directions(u.reshape(-1), v.reshape(-1), intrinsics.fl_x, intrinsics.fl_y, intrinsics.cx, intrinsics.cy)
+    if whole_image:
+        rows, cols = slice(0, h), slice(0, w)
+    else:
+        rows, cols = box_window(field.aabb.double().cpu().numpy(), c2w.double().cpu().numpy(), intrinsics)
+    v, u = torch.meshgrid(torch.arange(rows.start, rows.stop, device=device),
+                          torch.arange(cols.start, cols.stop, device=device), indexing="ij")
+    pixels = (v * w + u).reshape(-1)  # row-major, as the image: the chunks are the whole image's
+    dirs = camera_directions(u.reshape(-1).float(), v.reshape(-1).float(), intrinsics.fl_x, intrinsics.fl_y,
+                             intrinsics.cx, intrinsics.cy)
     origins, directions, cos_theta = world_rays(c2w.float(), dirs)
     t_near, t_far = intersect_aabb(origins, directions, field.aabb)
     hits = torch.isfinite(t_near).nonzero(as_tuple=True)[0]
     colour = torch.zeros(h * w, 3, device=device)
     opacity = torch.zeros(h * w, device=device)
-    depth = torch.zeros(h * w, device=device)
-    depth_unnormalised = torch.zeros(h * w, device=device)
+    depth_z = torch.zeros(h * w, device=device)
+    depth_z_unnormalised = torch.zeros(h * w, device=device)
     black = torch.zeros(1, 3, device=device)
     rounds_now = bool(in_rounds)
     for start in range(0, len(hits), chunk):
@@ -80,15 +92,16 @@ def render_view(field: ObjectField, grid: OccupancyGrid, c2w: torch.Tensor, intr
                           terminate_in_rounds=rounds_now)
         if in_rounds is None:
             rounds_now = out.n_samples < ROUNDS_BELOW_KEPT_SHARE * out.n_marched
-        colour[rays] = out.colour
-        opacity[rays] = out.opacity
-        depth[rays] = torch.where(out.opacity > 1e-6, out.depth / out.opacity.clamp(min=1e-6), torch.zeros_like(out.depth))
-        depth_unnormalised[rays] = out.depth
-    depth_z = depth * cos_theta
+        at = pixels[rays]
+        colour[at] = out.colour
+        opacity[at] = out.opacity
+        depth = torch.where(out.opacity > 1e-6, out.depth / out.opacity.clamp(min=1e-6), torch.zeros_like(out.depth))
+        depth_z[at] = depth * cos_theta[rays]
+        depth_z_unnormalised[at] = out.depth * cos_theta[rays]
     return RenderedView(colour=colour.reshape(h, w, 3).clamp(0, 1).cpu().numpy(),
                         opacity=opacity.reshape(h, w).clamp(0, 1).cpu().numpy().astype(np.float32),
                         depth_z=depth_z.reshape(h, w).cpu().numpy().astype(np.float32),
-                        depth_z_unnormalised=(depth_unnormalised * cos_theta).reshape(h, w).cpu().numpy().astype(np.float32))
+                        depth_z_unnormalised=depth_z_unnormalised.reshape(h, w).cpu().numpy().astype(np.float32))
 
 
 @dataclass
