@@ -894,6 +894,13 @@ def test_the_float32_mlp_kernel_against_float64(kernel: str):
             assert not hidden[:, w.shape[0]:].any()
         from_kept = ext.mlp_backward_f32(x, weights, upstream, True, kernel, kept)
         assert torch.equal(kept_out, got[0]) and all(torch.equal(a, b) for a, b in zip(from_kept, got[1:])), (widths, rows)
+        # the input's gradient in its first columns only (the colour MLP's features, not its view
+        # directions): those columns' bits, and the same weight gradients
+        for columns in sorted({1, (widths[0] + 1) // 2, 16 if widths[0] > 16 else widths[0]}):
+            for hidden in ([], kept):
+                part = ext.mlp_backward_f32(x, weights, upstream, True, kernel, hidden, columns)
+                assert part[0].shape == (rows, columns) and torch.equal(part[0], grad_x[:, :columns]), (widths, columns)
+                assert all(torch.equal(a, b) for a, b in zip(part[1:], grad_weights)), (widths, columns)
         for g, e in zip(got, [out.detach(), leaf.grad] + [w.grad for w in exact]):
             assert g.dtype == torch.float32 and g.shape == e.shape
             assert float((g.double() - e).norm() / e.norm()) <= 1e-5, (widths, rows)
@@ -912,6 +919,9 @@ def test_the_float32_mlp_kernel_against_float64(kernel: str):
     _, kept = ext.mlp_forward_f32_keeping(torch.zeros(9, 32), weights, kernel)
     with pytest.raises(RuntimeError, match="forward_f32_keeping's for this x"):  # kept from 9 rows, not 20
         ext.mlp_backward_f32(torch.zeros(20, 32), weights, torch.zeros(20, 16), True, kernel, [kept])
+    for columns in (0, 33):
+        with pytest.raises(RuntimeError, match="input_grad_columns must be -1"):
+            ext.mlp_backward_f32(torch.zeros(9, 32), weights, torch.zeros(9, 16), True, kernel, [], columns)
 
 
 def test_the_amx_mlp_on_odd_shapes_and_row_counts():

@@ -12,6 +12,10 @@ a round.
 times the encoding's backward with the tables' Adam step alone (``backward_adam``), 30 calls on
 the inputs of the 11th step's call, each on fresh copies of the tables and moments.
 
+``python tools/build_ab.py mlp DATASET STATE OTHER_SO THREADS ROUNDS``: as ``backward``, for the
+float32 MLPs' backward (``mlp_backward_f32``): each of the 11th step's calls (the colour MLP's and
+the density MLP's) 30 times; the milliseconds of all of them, and their outputs compared.
+
 ``python tools/build_ab.py schedule DATASET OTHER_SO ROUNDS``: the same with whole runs of the
 cup's default schedule from the start (the seconds of its steps), and whether every run's field
 ends bit for bit the same.
@@ -20,7 +24,8 @@ OTHER_SO is a build folder's ``objnerf_fused.so`` (``build/torch_extensions/KEY/
 older sources once (``git worktree add /tmp/old COMMIT``, then its ``python -m
 objnerf.train.fused``) and copy the file out; both builds run this checkout's Python code. A
 build from before the eighteenth round is given that round's new functions, doing what it did
-(:class:`BeforeKeptHidden`). Two builds cannot share a process: Python hands back the module it
+(:class:`BeforeKeptHidden`), and one from before the nineteenth round the input gradient of all
+columns (:class:`BeforeInputGradColumns`). Two builds cannot share a process: Python hands back the module it
 loaded first for the second file of the same name.
 """
 
@@ -52,8 +57,22 @@ class BeforeKeptHidden:
     def mlp_forward_f32_keeping(self, x, weights, kernel):
         return [self.module.mlp_forward_f32(x, weights, kernel)]
 
-    def mlp_backward_f32(self, x, weights, grad_out, want_input_grad, kernel, kept=()):
+    def mlp_backward_f32(self, x, weights, grad_out, want_input_grad, kernel, kept=(), input_grad_columns=-1):
         return self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel)
+
+
+class BeforeInputGradColumns:
+    """A build from before the float32 MLP's backward could give its input's first columns only
+    (nineteenth round): it gives them all, as it did (the caller reads the first ones)."""
+
+    def __init__(self, module):
+        self.module = module
+
+    def __getattr__(self, name):
+        return getattr(self.module, name)
+
+    def mlp_backward_f32(self, x, weights, grad_out, want_input_grad, kernel, kept=(), input_grad_columns=-1):
+        return self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel, kept)
 
 
 def use_build(path: str) -> None:
@@ -66,6 +85,8 @@ def use_build(path: str) -> None:
     loader.exec_module(module)
     if not hasattr(module, "mlp_forward_f32_keeping"):
         module = BeforeKeptHidden(module)
+    elif "input_grad_columns" not in module.mlp_backward_f32.__doc__:
+        module = BeforeInputGradColumns(module)
     fused.extension = lambda: module
 
 
@@ -79,16 +100,16 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
 
     if build != THIS_BUILD:
         use_build(build)
-    if mode in ("late", "backward"):
+    if mode in ("late", "backward", "mlp"):
         provenance.set_threads(int(args[2]))
     cfg = compose("train", [f"data={args[0]}", "object=cup", "out_dir=/nonexistent"])
     run = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    if mode in ("late", "backward"):
+    if mode in ("late", "backward", "mlp"):
         run.load(torch.load(args[1], weights_only=False))
         for _ in range(10):
             run.train_step()
-    if mode == "backward":
-        return time_backward_adam(run)
+    if mode in ("backward", "mlp"):
+        return time_calls(run, {"backward": "backward_adam", "mlp": "mlp_backward_f32"}[mode])
     steps = 40 if mode == "late" else cfg.train.steps
     start = time.perf_counter()
     for _ in range(steps):
@@ -98,8 +119,11 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
     return {"ms_a_step": 1000 * seconds / steps, "seconds": seconds, "field": digest}
 
 
-def time_backward_adam(run) -> dict:
-    """Median milliseconds of ``backward_adam`` on the next step's inputs (worker, ``backward``)."""
+def time_calls(run, name: str) -> dict:
+    """Median milliseconds of the next step's calls of the extension's ``name``, all of them 30
+    times, each on fresh copies of its tensors (``backward_adam`` steps the tables and moments in
+    place); the digest of the last repetition's tensors and outputs (worker, ``backward`` and
+    ``mlp``)."""
     import torch
 
     from objnerf.train import fused
@@ -107,24 +131,32 @@ def time_backward_adam(run) -> dict:
     module, recorded = fused.extension(), []
 
     class Recording:
-        def __getattr__(self, name):
-            return getattr(module, name)
+        def __getattr__(self, attribute):
+            return getattr(module, attribute)
 
-        def backward_adam(self, *args):
-            recorded.append([a.clone() if isinstance(a, torch.Tensor) else a for a in args])
-            return module.backward_adam(*args)
+    def record(*args):
+        recorded.append([a.clone() if isinstance(a, torch.Tensor) else a for a in args])
+        return getattr(module, name)(*args)
 
-    fused.extension = lambda: Recording()
+    recording = Recording()
+    setattr(recording, name, record)
+    fused.extension = lambda: recording
     run.train_step()
     fused.extension = lambda: module
-    args = recorded[0]
+    if not recorded:
+        sys.exit(f"build_ab: the step made no {name} call")
     times = []
     for _ in range(30):
-        fresh = [a.clone() if isinstance(a, torch.Tensor) else a for a in args]  # tables and moments stepped in place
+        fresh = [[a.clone() if isinstance(a, torch.Tensor) else a for a in args] for args in recorded]
         start = time.perf_counter()
-        module.backward_adam(*fresh)
+        outputs = [getattr(module, name)(*args) for args in fresh]
         times.append(time.perf_counter() - start)
-    digest = hashlib.sha256(b"".join(a.numpy().tobytes() for a in fresh if isinstance(a, torch.Tensor))).hexdigest()
+    if name == "mlp_backward_f32":  # an older build gives the input gradient's every column: compare those asked for
+        outputs = [[out[0][:, :args[6]] if len(args) > 6 and args[6] != -1 and out[0] is not None else out[0], *out[1:]]
+                   for out, args in zip(outputs, recorded)]
+    tensors = [a for args in fresh for a in args if isinstance(a, torch.Tensor)]
+    tensors += [t for out in outputs for t in (out if isinstance(out, (list, tuple)) else [out]) if isinstance(t, torch.Tensor)]
+    digest = hashlib.sha256(b"".join(t.contiguous().numpy().tobytes() for t in tensors)).hexdigest()
     return {"ms_a_step": 1000 * statistics.median(times), "seconds": sum(times), "field": digest}
 
 
@@ -138,7 +170,7 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
                 sys.exit(f"build_ab: a {labels[build]} process failed:\n{out.stderr[-2000:]}")
             results[build].append(json.loads(out.stdout.strip().splitlines()[-1]))
     key = "seconds" if mode == "schedule" else "ms_a_step"
-    unit = {"late": "ms a step", "backward": "ms a call", "schedule": "s for the schedule"}[mode]
+    unit = {"late": "ms a step", "backward": "ms a call", "mlp": "ms for the calls", "schedule": "s for the schedule"}[mode]
     for build, label in labels.items():
         values = [r[key] for r in results[build]]
         print(f"{label}: {statistics.median(values):.2f} {unit} (each process: {' '.join(f'{v:.2f}' for v in values)})")
@@ -146,7 +178,7 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
     print(f"this build minus the other, round by round: median {statistics.median(paired):+.2f} "
           f"({sum(d < 0 for d in paired)} of {len(paired)} rounds faster)")
     fields = {r["field"] for rs in results.values() for r in rs}
-    what = "tables and moments after the call" if mode == "backward" else "field"
+    what = {"backward": "tables and moments after the call", "mlp": "outputs of the calls"}.get(mode, "field")
     print(f"every process's {what} bit for bit the same:", len(fields) == 1)
 
 
@@ -154,7 +186,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     if len(sys.argv) >= 4 and sys.argv[1] == "worker":
         print(json.dumps(worker(sys.argv[2], sys.argv[3], sys.argv[4:])))
-    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward"):
+    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward", "mlp"):
         compare(sys.argv[1], sys.argv[4], int(sys.argv[6]), [sys.argv[2], sys.argv[3], sys.argv[5]])
     elif len(sys.argv) == 5 and sys.argv[1] == "schedule":
         compare("schedule", sys.argv[3], int(sys.argv[4]), [sys.argv[2]])

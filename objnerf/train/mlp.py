@@ -233,8 +233,12 @@ class _FusedMLPFunction(torch.autograd.Function):
         if ctx.kernel == "amx":
             grad_x, *grad_weights = ext.mlp_backward(x, weights, grad_out.float().contiguous(), want_input_grad)
         else:
+            # the input's gradient up to the last block that needs it: the colour MLP's features,
+            # not its view directions after them
+            ends = [sum(width for width, _ in ctx.input_blocks[:i + 1]) for i in range(len(ctx.input_blocks))]
+            columns = max((end for end, needed in zip(ends, input_needs_grad) if needed), default=-1)
             grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, grad_out.float().contiguous(), want_input_grad, ctx.kernel,
-                                                         kept)
+                                                         kept, columns)
         grad_inputs, column = [], 0
         for (width, dtype), needed in zip(ctx.input_blocks, input_needs_grad):
             grad_inputs.append(grad_x[:, column:column + width].to(dtype) if needed else None)

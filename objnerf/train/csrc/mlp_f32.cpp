@@ -72,15 +72,15 @@ struct Avx512 {
   // A[m * a_row + k * a_col]; relu: C = max(0, C) as it is stored (torch.relu's NaN and -0: max
   // returns its second operand when either is NaN or both are zeros)
   template <int NB, int ROWS>
-  static inline void rows_times(const float* A, int64_t a_row, int64_t a_col, const float* B, int K, float* C, int64_t ldc,
-                                bool accumulate, bool relu) {
+  static inline void rows_times(const float* A, int64_t a_row, int64_t a_col, const float* B, int64_t ldb, int K, float* C,
+                                int64_t ldc, bool accumulate, bool relu) {
     constexpr int NV = NB;
     __m512 acc[ROWS][NV];
     for (int r = 0; r < ROWS; ++r)
       for (int j = 0; j < NV; ++j) acc[r][j] = accumulate ? _mm512_load_ps(C + r * ldc + 16 * j) : _mm512_setzero_ps();
     for (int k = 0; k < K; ++k) {
       __m512 b[NV];
-      for (int j = 0; j < NV; ++j) b[j] = _mm512_load_ps(B + static_cast<int64_t>(k) * NV * 16 + 16 * j);
+      for (int j = 0; j < NV; ++j) b[j] = _mm512_load_ps(B + k * ldb + 16 * j);
       for (int r = 0; r < ROWS; ++r) {
         const __m512 a = _mm512_set1_ps(A[r * a_row + k * a_col]);
         for (int j = 0; j < NV; ++j) acc[r][j] = _mm512_fmadd_ps(a, b[j], acc[r][j]);
@@ -91,21 +91,28 @@ struct Avx512 {
       for (int j = 0; j < NV; ++j) _mm512_store_ps(C + r * ldc + 16 * j, relu ? _mm512_max_ps(zero, acc[r][j]) : acc[r][j]);
   }
 
-  // C (M x N, ldc = N) (+)= A (M x K, through strides) B (K x N, row-major); M a multiple of 8
+  // C (M x N, ldc = N) (+)= A (M x K, through strides) B (K x N, its rows ldb >= N apart); M a
+  // multiple of the row block (rows_for)
   template <int NB, int ROWS>
-  static void product_of(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, float* C,
-                         bool accumulate, bool relu) {
+  static void product_of(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, int64_t ldb,
+                         float* C, bool accumulate, bool relu) {
     for (int m = 0; m < M; m += ROWS)
-      rows_times<NB, ROWS>(A + m * a_row, a_row, a_col, B, K, C + static_cast<int64_t>(m) * N, N, accumulate, relu);
+      rows_times<NB, ROWS>(A + m * a_row, a_row, a_col, B, ldb, K, C + static_cast<int64_t>(m) * N, N, accumulate, relu);
   }
 
-  static void product(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, float* C,
-                      bool accumulate, bool relu) {
+  // the least M >= rows that product takes for N columns (a multiple of its row block)
+  static int rows_for(int rows, int N) {
+    const int block = N / 16 <= 2 ? 8 : 4;
+    return (rows + block - 1) / block * block;
+  }
+
+  static void product(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, int64_t ldb,
+                      float* C, bool accumulate, bool relu) {
     switch (N / 16) {
-      case 1: product_of<1, 8>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
-      case 2: product_of<2, 8>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
-      case 3: product_of<3, 4>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
-      default: product_of<4, 4>(M, N, K, A, a_row, a_col, B, C, accumulate, relu); break;
+      case 1: product_of<1, 8>(M, N, K, A, a_row, a_col, B, ldb, C, accumulate, relu); break;
+      case 2: product_of<2, 8>(M, N, K, A, a_row, a_col, B, ldb, C, accumulate, relu); break;
+      case 3: product_of<3, 4>(M, N, K, A, a_row, a_col, B, ldb, C, accumulate, relu); break;
+      default: product_of<4, 4>(M, N, K, A, a_row, a_col, B, ldb, C, accumulate, relu); break;
     }
   }
 
@@ -148,14 +155,17 @@ struct Avx2 {
       for (int j = 0; j < 2; ++j) _mm256_store_ps(C + r * ldc + 8 * j, relu ? _mm256_max_ps(zero, acc[r][j]) : acc[r][j]);
   }
 
-  // C (M x N, ldc = N) (+)= A (M x K, through strides) B (K x N, row-major); M even, a group of
-  // rows through every panel while its A rows are in L1
-  static void product(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, float* C,
-                      bool accumulate, bool relu) {
+  // the least M >= rows that product takes (an even one)
+  static int rows_for(int rows, int) { return (rows + 1) / 2 * 2; }
+
+  // C (M x N, ldc = N) (+)= A (M x K, through strides) B (K x N, its rows ldb >= N apart); M
+  // even, a group of rows through every panel while its A rows are in L1
+  static void product(int M, int N, int K, const float* A, int64_t a_row, int64_t a_col, const float* B, int64_t ldb,
+                      float* C, bool accumulate, bool relu) {
     auto rows = [&](auto count, int m) {
       for (int c = 0; c < N; c += PANEL)
-        rows_times<decltype(count)::value>(A + m * a_row, a_row, a_col, B + c, N, K, C + static_cast<int64_t>(m) * N + c, N,
-                                           accumulate, relu);
+        rows_times<decltype(count)::value>(A + m * a_row, a_row, a_col, B + c, ldb, K, C + static_cast<int64_t>(m) * N + c,
+                                           N, accumulate, relu);
     };
     int m = 0;
     for (; m + ROWS <= M; m += ROWS) rows(std::integral_constant<int, ROWS>{}, m);
@@ -233,7 +243,7 @@ void forward_block(const float* x, int64_t row0, int rows, const Shapes& s, cons
     if (l == L - 1 && backward) break;
     float* out = l < L - 1 ? hidden_of(b, kept, l + 1, row0, s) : b.z.data();
     Kernel::product(m, s.padded[l + 1], s.padded[l], hidden_of(b, kept, l, row0, s), s.padded[l], 1,
-                    layers[l].transposed.data(), out, false, l < L - 1);
+                    layers[l].transposed.data(), s.padded[l + 1], out, false, l < L - 1);
   }
 }
 
@@ -256,11 +266,12 @@ void forward_rows(const float* xp, int64_t n, const Shapes& s, const std::vector
   }
 }
 
-// the block's gradients: the weights' into dw (accumulated), the input's into gxp unless null
-// the hidden layers from `kept` where given (mlp_forward_f32_keeping's), else computed again
+// the block's gradients: the weights' into dw (accumulated), the input's first gx_columns
+// columns into gxp (N x gx_columns) unless it is null; the hidden layers from `kept` where given
+// (mlp_forward_f32_keeping's), else computed again
 template <class Kernel>
 void backward_rows(const float* xp, const float* gp, int64_t n, const Shapes& s, const std::vector<PaddedLayer>& layers,
-                   float* const* kept, float* gxp, objnerf_mlp::ThreadGradients& partial) {
+                   float* const* kept, float* gxp, int gx_columns, objnerf_mlp::ThreadGradients& partial) {
   const int L = static_cast<int>(layers.size());
   const int64_t blocks = (n + BLOCK - 1) / BLOCK;
 #pragma omp parallel num_threads(static_cast<int>(partial.size()))
@@ -280,17 +291,26 @@ void backward_rows(const float* xp, const float* gp, int64_t n, const Shapes& s,
       load_rows(gp, s.width[L], row0, rows, s.padded[L], b.g.data());
       for (int l = L - 1; l >= 0; --l) {
         const int in = s.padded[l], out = s.padded[l + 1];
+        // Only the layer's real outputs carry gradient: g's padded columns and W_l's padded rows
+        // are zeros, whose terms change no sum. So dW_l's rows past them (which stay zero) are
+        // not computed, and g W_l is contracted over the real outputs only: for the colour MLP's
+        // 3 outputs, padded to 16, 1,600 of its backward's 14,336 multiply-adds a row.
+        const int live_out = s.width[l + 1];
         // dLoss/dW_l += g^T h_{l-1}: A(o, r) = g[r][o], contracted over the block's rows
         const float* h = hidden_of(b, kept, l, row0, s);
-        Kernel::product(out, in, rows, b.g.data(), 1, out, h, dw[l].data(), true, false);
+        Kernel::product(std::min(out, Kernel::rows_for(live_out, in)), in, rows, b.g.data(), 1, out, h, in, dw[l].data(),
+                        true, false);
         if (l == 0 && gxp == nullptr) break;
-        // the gradient flowing into the layer: g W_l (rows x in), then the ReLU's mask h > 0
-        Kernel::product(m, in, out, b.g.data(), out, 1, layers[l].plain.data(), b.z.data(), false, false);
+        // the gradient flowing into the layer: g W_l (rows x in), then the ReLU's mask h > 0; into
+        // the input, only its wanted columns (the colour MLP's first 16 of 32: its view
+        // directions need none), 1,024 more multiply-adds a row spared
+        const int columns = l > 0 ? in : padded16(gx_columns);
+        Kernel::product(m, columns, live_out, b.g.data(), out, 1, layers[l].plain.data(), in, b.z.data(), false, false);
         if (l > 0) {
           Kernel::relu_mask(h, b.z.data(), b.g.data(), m * in);
         } else {
           for (int r = 0; r < rows; ++r)
-            std::memcpy(gxp + (row0 + r) * s.width[0], b.z.data() + r * in, s.width[0] * sizeof(float));
+            std::memcpy(gxp + (row0 + r) * gx_columns, b.z.data() + r * columns, gx_columns * sizeof(float));
         }
       }
     }
@@ -370,12 +390,17 @@ std::vector<torch::Tensor> mlp_forward_f32_keeping(torch::Tensor x, std::vector<
   return kept;
 }
 
-// [the input's gradient (N x in; empty unless want_input_grad), each weight's gradient (out x in)]
-// for the output's gradient grad_out (N x out), all float32. kept: the forward's hidden layers
-// (mlp_forward_f32_keeping) of this very x and these weights, or empty to compute them again.
+// [the input's gradient (N x in, or N x input_grad_columns: its first columns; empty unless
+// want_input_grad), each weight's gradient (out x in)] for the output's gradient grad_out (N x
+// out), all float32. kept: the forward's hidden layers (mlp_forward_f32_keeping) of this very x
+// and these weights, or empty to compute them again. input_grad_columns: -1 for every column.
 std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
-                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept) {
+                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept,
+                                            int64_t input_grad_columns) {
   const Shapes s = check_shapes(x, weights);
+  TORCH_CHECK(input_grad_columns == -1 || (input_grad_columns >= 1 && input_grad_columns <= s.width[0]),
+              "mlp_f32: input_grad_columns must be -1 (all) or 1 to ", s.width[0], ", got ", input_grad_columns);
+  const int gx_columns = input_grad_columns == -1 ? s.width[0] : static_cast<int>(input_grad_columns);
   check_kernel(kernel);
   objnerf_mlp::check_grad_out(grad_out, x, s, "mlp_f32");
   const int64_t n = x.size(0);
@@ -389,7 +414,7 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
   }
   x = x.contiguous();
   grad_out = grad_out.contiguous();
-  auto grad_x = want_input_grad ? torch::empty({n, s.width[0]}, x.options()) : torch::Tensor();
+  auto grad_x = want_input_grad ? torch::empty({n, gx_columns}, x.options()) : torch::Tensor();
   std::vector<torch::Tensor> result{grad_x};
 #ifdef OBJNERF_VECTOR_MLP
   const auto layers = pad_all(weights, s);
@@ -400,10 +425,10 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
   std::vector<float*> kept_pointers = pointers_of(kept);
   float* const* kp = kept.empty() ? nullptr : kept_pointers.data();
 #ifdef OBJNERF_AVX512_MLP
-  if (kernel == "avx512") backward_rows<Avx512>(xp, gp, n, s, layers, kp, gxp, partial);
+  if (kernel == "avx512") backward_rows<Avx512>(xp, gp, n, s, layers, kp, gxp, gx_columns, partial);
 #endif
 #ifdef OBJNERF_AVX2_MLP
-  if (kernel == "avx2") backward_rows<Avx2>(xp, gp, n, s, layers, kp, gxp, partial);
+  if (kernel == "avx2") backward_rows<Avx2>(xp, gp, n, s, layers, kp, gxp, gx_columns, partial);
 #endif
   objnerf_mlp::append_weight_gradients(partial, s, x.options(), result);
 #endif

@@ -39,7 +39,8 @@ std::vector<std::string> mlp_f32_kernels_built();
 torch::Tensor mlp_forward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
 std::vector<torch::Tensor> mlp_forward_f32_keeping(torch::Tensor x, std::vector<torch::Tensor> weights, std::string kernel);
 std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::Tensor> weights, torch::Tensor grad_out,
-                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept);
+                                            bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept,
+                                            int64_t input_grad_columns);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
@@ -69,9 +70,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("weights"), py::arg("kernel"));
   m.def("mlp_backward_f32", &mlp_backward_f32,
         "its backward: [input gradient or empty, weight gradients], float32; kept: mlp_forward_f32_keeping's hidden "
-        "layers, or empty to compute them again",
+        "layers, or empty to compute them again; input_grad_columns: the input gradient's first columns only (N x "
+        "that), -1 for all",
         py::arg("x"), py::arg("weights"), py::arg("grad_out"), py::arg("want_input_grad"), py::arg("kernel"),
-        py::arg("kept") = std::vector<torch::Tensor>());
+        py::arg("kept") = std::vector<torch::Tensor>(), py::arg("input_grad_columns") = -1);
   m.def("density_in_rounds", &density_in_rounds,
         "early termination's density pass in rounds a ray (fused encoding, AMX or fused float32 MLP) and its keep rule: "
         "[kept features, kept outputs, kept rows, evaluated]",
