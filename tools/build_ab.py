@@ -15,6 +15,8 @@ the inputs of the 11th step's call, each on fresh copies of the tables and momen
 ``python tools/build_ab.py mlp DATASET STATE OTHER_SO THREADS ROUNDS``: as ``backward``, for the
 float32 MLPs' backward (``mlp_backward_f32``): each of the 11th step's calls (the colour MLP's and
 the density MLP's) 30 times; the milliseconds of all of them, and their outputs compared.
+``mlp_forward``: the same for the colour MLP's forward that keeps its hidden layers
+(``mlp_forward_f32_keeping``).
 
 ``python tools/build_ab.py schedule DATASET OTHER_SO ROUNDS``: the same with whole runs of the
 cup's default schedule from the start (the seconds of its steps), and whether every run's field
@@ -100,16 +102,17 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
 
     if build != THIS_BUILD:
         use_build(build)
-    if mode in ("late", "backward", "mlp"):
+    if mode in ("late", "backward", "mlp", "mlp_forward"):
         provenance.set_threads(int(args[2]))
     cfg = compose("train", [f"data={args[0]}", "object=cup", "out_dir=/nonexistent"])
     run = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    if mode in ("late", "backward", "mlp"):
+    if mode in ("late", "backward", "mlp", "mlp_forward"):
         run.load(torch.load(args[1], weights_only=False))
         for _ in range(10):
             run.train_step()
-    if mode in ("backward", "mlp"):
-        return time_calls(run, {"backward": "backward_adam", "mlp": "mlp_backward_f32"}[mode])
+    calls = {"backward": "backward_adam", "mlp": "mlp_backward_f32", "mlp_forward": "mlp_forward_f32_keeping"}
+    if mode in calls:
+        return time_calls(run, calls[mode])
     steps = 40 if mode == "late" else cfg.train.steps
     start = time.perf_counter()
     for _ in range(steps):
@@ -170,7 +173,8 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
                 sys.exit(f"build_ab: a {labels[build]} process failed:\n{out.stderr[-2000:]}")
             results[build].append(json.loads(out.stdout.strip().splitlines()[-1]))
     key = "seconds" if mode == "schedule" else "ms_a_step"
-    unit = {"late": "ms a step", "backward": "ms a call", "mlp": "ms for the calls", "schedule": "s for the schedule"}[mode]
+    unit = {"late": "ms a step", "backward": "ms a call", "mlp": "ms for the calls", "mlp_forward": "ms for the calls",
+            "schedule": "s for the schedule"}[mode]
     for build, label in labels.items():
         values = [r[key] for r in results[build]]
         print(f"{label}: {statistics.median(values):.2f} {unit} (each process: {' '.join(f'{v:.2f}' for v in values)})")
@@ -178,7 +182,8 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
     print(f"this build minus the other, round by round: median {statistics.median(paired):+.2f} "
           f"({sum(d < 0 for d in paired)} of {len(paired)} rounds faster)")
     fields = {r["field"] for rs in results.values() for r in rs}
-    what = {"backward": "tables and moments after the call", "mlp": "outputs of the calls"}.get(mode, "field")
+    what = {"backward": "tables and moments after the call", "mlp": "outputs of the calls",
+            "mlp_forward": "outputs of the calls"}.get(mode, "field")
     print(f"every process's {what} bit for bit the same:", len(fields) == 1)
 
 
@@ -186,7 +191,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     if len(sys.argv) >= 4 and sys.argv[1] == "worker":
         print(json.dumps(worker(sys.argv[2], sys.argv[3], sys.argv[4:])))
-    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward", "mlp"):
+    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward", "mlp", "mlp_forward"):
         compare(sys.argv[1], sys.argv[4], int(sys.argv[6]), [sys.argv[2], sys.argv[3], sys.argv[5]])
     elif len(sys.argv) == 5 and sys.argv[1] == "schedule":
         compare("schedule", sys.argv[3], int(sys.argv[4]), [sys.argv[2]])
