@@ -40,6 +40,7 @@ True
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -235,7 +236,7 @@ class _FusedMLPFunction(torch.autograd.Function):
         else:
             # the input's gradient up to the last block that needs it: the colour MLP's features,
             # not its view directions after them
-            ends = [sum(width for width, _ in ctx.input_blocks[:i + 1]) for i in range(len(ctx.input_blocks))]
+            ends = itertools.accumulate(width for width, _ in ctx.input_blocks)
             columns = max((end for end, needed in zip(ends, input_needs_grad) if needed), default=-1)
             grad_x, *grad_weights = ext.mlp_backward_f32(x, weights, grad_out.float().contiguous(), want_input_grad, ctx.kernel,
                                                          kept, columns)
