@@ -44,6 +44,18 @@ import time
 from pathlib import Path
 
 THIS_BUILD = "-"
+# the modes that time one extension call of a late step, and that call
+CALLS = {"backward": "backward_adam", "mlp": "mlp_backward_f32", "mlp_forward": "mlp_forward_f32_keeping"}
+LATE_MODES = ("late", *CALLS)
+
+
+def first_columns(result: list, input_grad_columns: int) -> list:
+    """``mlp_backward_f32``'s result as a build that takes ``input_grad_columns`` gives it: the
+    input gradient's first columns only."""
+    grad_x, *grad_weights = result
+    if grad_x is not None and input_grad_columns != -1:
+        grad_x = grad_x[:, :input_grad_columns]
+    return [grad_x, *grad_weights]
 
 
 class BeforeKeptHidden:
@@ -60,12 +72,13 @@ class BeforeKeptHidden:
         return [self.module.mlp_forward_f32(x, weights, kernel)]
 
     def mlp_backward_f32(self, x, weights, grad_out, want_input_grad, kernel, kept=(), input_grad_columns=-1):
-        return self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel)
+        return first_columns(self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel),
+                             input_grad_columns)
 
 
 class BeforeInputGradColumns:
     """A build from before the float32 MLP's backward could give its input's first columns only
-    (nineteenth round): it gives them all, as it did (the caller reads the first ones)."""
+    (nineteenth round): it computes them all, as it did, and hands back the first ones."""
 
     def __init__(self, module):
         self.module = module
@@ -74,7 +87,8 @@ class BeforeInputGradColumns:
         return getattr(self.module, name)
 
     def mlp_backward_f32(self, x, weights, grad_out, want_input_grad, kernel, kept=(), input_grad_columns=-1):
-        return self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel, kept)
+        return first_columns(self.module.mlp_backward_f32(x, weights, grad_out, want_input_grad, kernel, kept),
+                             input_grad_columns)
 
 
 def use_build(path: str) -> None:
@@ -102,17 +116,16 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
 
     if build != THIS_BUILD:
         use_build(build)
-    if mode in ("late", "backward", "mlp", "mlp_forward"):
+    if mode in LATE_MODES:
         provenance.set_threads(int(args[2]))
     cfg = compose("train", [f"data={args[0]}", "object=cup", "out_dir=/nonexistent"])
     run = Trainer(cfg, prepare(cfg), torch.device("cpu"))
-    if mode in ("late", "backward", "mlp", "mlp_forward"):
+    if mode in LATE_MODES:
         run.load(torch.load(args[1], weights_only=False))
         for _ in range(10):
             run.train_step()
-    calls = {"backward": "backward_adam", "mlp": "mlp_backward_f32", "mlp_forward": "mlp_forward_f32_keeping"}
-    if mode in calls:
-        return time_calls(run, calls[mode])
+    if mode in CALLS:
+        return time_calls(run, CALLS[mode])
     steps = 40 if mode == "late" else cfg.train.steps
     start = time.perf_counter()
     for _ in range(steps):
@@ -125,8 +138,8 @@ def worker(mode: str, build: str, args: list[str]) -> dict:
 def time_calls(run, name: str) -> dict:
     """Median milliseconds of the next step's calls of the extension's ``name``, all of them 30
     times, each on fresh copies of its tensors (``backward_adam`` steps the tables and moments in
-    place); the digest of the last repetition's tensors and outputs (worker, ``backward`` and
-    ``mlp``)."""
+    place); the digest of the last repetition's tensors and outputs (worker, the modes of
+    ``CALLS``)."""
     import torch
 
     from objnerf.train import fused
@@ -154,11 +167,9 @@ def time_calls(run, name: str) -> dict:
         start = time.perf_counter()
         outputs = [getattr(module, name)(*args) for args in fresh]
         times.append(time.perf_counter() - start)
-    if name == "mlp_backward_f32":  # an older build gives the input gradient's every column: compare those asked for
-        outputs = [[out[0][:, :args[6]] if len(args) > 6 and args[6] != -1 and out[0] is not None else out[0], *out[1:]]
-                   for out, args in zip(outputs, recorded)]
     tensors = [a for args in fresh for a in args if isinstance(a, torch.Tensor)]
-    tensors += [t for out in outputs for t in (out if isinstance(out, (list, tuple)) else [out]) if isinstance(t, torch.Tensor)]
+    for out in outputs:
+        tensors += [t for t in (out if isinstance(out, (list, tuple)) else [out]) if isinstance(t, torch.Tensor)]
     digest = hashlib.sha256(b"".join(t.contiguous().numpy().tobytes() for t in tensors)).hexdigest()
     return {"ms_a_step": 1000 * statistics.median(times), "seconds": sum(times), "field": digest}
 
@@ -173,8 +184,8 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
                 sys.exit(f"build_ab: a {labels[build]} process failed:\n{out.stderr[-2000:]}")
             results[build].append(json.loads(out.stdout.strip().splitlines()[-1]))
     key = "seconds" if mode == "schedule" else "ms_a_step"
-    unit = {"late": "ms a step", "backward": "ms a call", "mlp": "ms for the calls", "mlp_forward": "ms for the calls",
-            "schedule": "s for the schedule"}[mode]
+    unit = {"late": "ms a step", "backward": "ms a call", "schedule": "s for the schedule"}.get(mode,
+                                                                                            "ms for the calls")
     for build, label in labels.items():
         values = [r[key] for r in results[build]]
         print(f"{label}: {statistics.median(values):.2f} {unit} (each process: {' '.join(f'{v:.2f}' for v in values)})")
@@ -182,8 +193,8 @@ def compare(mode: str, other_so: str, rounds: int, args: list[str]) -> None:
     print(f"this build minus the other, round by round: median {statistics.median(paired):+.2f} "
           f"({sum(d < 0 for d in paired)} of {len(paired)} rounds faster)")
     fields = {r["field"] for rs in results.values() for r in rs}
-    what = {"backward": "tables and moments after the call", "mlp": "outputs of the calls",
-            "mlp_forward": "outputs of the calls"}.get(mode, "field")
+    what = {"late": "field", "schedule": "field",
+            "backward": "tables and moments after the call"}.get(mode, "outputs of the calls")
     print(f"every process's {what} bit for bit the same:", len(fields) == 1)
 
 
@@ -191,7 +202,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     if len(sys.argv) >= 4 and sys.argv[1] == "worker":
         print(json.dumps(worker(sys.argv[2], sys.argv[3], sys.argv[4:])))
-    elif len(sys.argv) == 7 and sys.argv[1] in ("late", "backward", "mlp", "mlp_forward"):
+    elif len(sys.argv) == 7 and sys.argv[1] in LATE_MODES:
         compare(sys.argv[1], sys.argv[4], int(sys.argv[6]), [sys.argv[2], sys.argv[3], sys.argv[5]])
     elif len(sys.argv) == 5 and sys.argv[1] == "schedule":
         compare("schedule", sys.argv[3], int(sys.argv[4]), [sys.argv[2]])
