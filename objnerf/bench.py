@@ -53,7 +53,7 @@ TTQ_MAE_CM, TTQ_IOU = 1.0, 0.95
 
 
 def machine() -> str:
-    cpu = provenance.cpu_model()
+    cpu = provenance.cpu_identity()
     gpu = f", CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}{gpu}, {platform.system()} {platform.machine()}"
 

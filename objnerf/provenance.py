@@ -45,6 +45,51 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# the vector features the fused kernels choose between (csrc/; docs/performance.md), in the
+# order a description lists them
+KERNEL_FEATURES = ("avx2", "fma", "avx512f", "amx_bf16")
+
+
+def describe_cpu(cpuinfo: str) -> str:
+    """The first processor of a ``/proc/cpuinfo`` text: its model name, family, model and
+    stepping (a name such as "AMD EPYC" covers several generations), and which of the kernels'
+    vector features it has. A text without those fields gives what it has (maybe "").
+
+    >>> describe_cpu("vendor_id: AuthenticAMD\\ncpu family: 23\\nmodel: 49\\nmodel name: AMD EPYC\\n"
+    ...              "stepping: 0\\nflags: fpu avx avx2 fma\\n\\nprocessor: 1\\nmodel name: other")
+    'AMD EPYC (family 23 model 49 stepping 0; avx2 fma, no avx512f amx_bf16)'
+    """
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block ends
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name", "")
+    if "flags" not in fields:
+        return name
+    flags = set(fields["flags"].split())
+    has = [f for f in KERNEL_FEATURES if f in flags]
+    lacks = [f for f in KERNEL_FEATURES if f not in flags]
+    identity = " ".join(f"{label} {fields[key]}" for label, key in
+                        (("family", "cpu family"), ("model", "model"), ("stepping", "stepping")) if key in fields)
+    features = ", ".join(part for part in (" ".join(has), "no " + " ".join(lacks) if lacks else "") if part)
+    details = "; ".join(part for part in (identity, features) if part)
+    return f"{name} ({details})".strip()
+
+
+@functools.cache
+def cpu_identity() -> str:
+    """:func:`describe_cpu` of this machine (the bench's ``machine``); :func:`cpu_model` where
+    ``/proc/cpuinfo`` cannot be read."""
+    try:
+        return describe_cpu(Path("/proc/cpuinfo").read_text()) or cpu_model()
+    except OSError:
+        return cpu_model()
+
+
 def set_threads(threads: int) -> int:
     """Use ``threads`` CPU threads for torch, its OpenMP pool and the fused kernels (0: torch's
     default, every core); returns the count in force."""

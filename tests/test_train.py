@@ -15,6 +15,7 @@ import pytest
 import scipy.linalg
 import torch
 
+from objnerf import provenance
 from objnerf.cli import compose
 from objnerf.errors import ObjnerfError
 from objnerf.train.encoding import HashGridConfig, HashGridReference
@@ -1118,6 +1119,36 @@ def test_required_fused_kernels_that_cannot_build_are_a_one_line_error(tiny_data
     assert "Traceback" not in result.stderr and not (tmp_path / "run").exists()
 
 
+def test_the_kernels_build_with_the_ninja_the_environment_pins(tmp_path: Path):
+    """torch's build runs the first ``ninja`` on ``PATH``; a system ninja of another version
+    (this machine's /usr/bin has 1.11) discards the other's build log and rebuilds every kernel,
+    so the build puts the environment's own first: the one ``environment.lock`` pins, whatever
+    ``PATH`` the process was started with (``make`` runs the environment's Python without it)."""
+    import re
+    import shutil
+
+    from objnerf.train import fused
+
+    environment_bin = tmp_path / "env-bin"
+    environment_bin.mkdir()
+    assert fused.path_with_environment_ninja_first(f"/usr/bin{os.pathsep}{environment_bin}", environment_bin) == (
+        f"/usr/bin{os.pathsep}{environment_bin}")  # no ninja there: unchanged
+    (environment_bin / "ninja").write_text("")
+    assert fused.path_with_environment_ninja_first(f"/usr/bin{os.pathsep}{environment_bin}", environment_bin) == (
+        f"{environment_bin}{os.pathsep}/usr/bin")
+    pinned = re.search(r"^ninja==(\S+)$", (REPO / "environment.lock").read_text(), re.MULTILINE).group(1)
+    before = os.environ["PATH"]
+    try:
+        os.environ["PATH"] = os.defpath  # as make starts it: the environment's folder not on it
+        with fused.environment_ninja_first():
+            ninja = shutil.which("ninja")
+            version = subprocess.run([ninja, "--version"], capture_output=True, text=True, timeout=60).stdout
+        assert os.environ["PATH"] == os.defpath
+    finally:
+        os.environ["PATH"] = before
+    assert Path(ninja).parent == Path(sys.executable).parent and version.startswith(pinned), (ninja, version, pinned)
+
+
 def test_subnormals_are_flushed_in_every_thread():
     """torch.set_flush_denormal flags the calling thread only; ours flags every OpenMP thread, so
     a parallel product that makes subnormals gives exact zeros in every element (checked on the
@@ -1180,6 +1211,7 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
         assert bench["surface_chamfer_cm"]["default"] == pytest.approx(bench["surface_chamfer_cm"]["reference"], rel=1e-6)
     assert set(bench["adam_step_s"]) == {"default", "every_entry"} and all(v > 0 for v in bench["adam_step_s"].values())
     assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
+    assert provenance.cpu_identity() in bench["machine"]
     assert "| train_samples_per_s |" in result.stdout
     from objnerf.train.field import fused_kernels_here
     from objnerf.train.mlp import fast_bfloat16_here
@@ -1188,6 +1220,35 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
     assert (speedup is None) == (not (fused_kernels_here("auto") and fast_bfloat16_here()))
     assert speedup is None or speedup > 0
     _check_the_spread_of_bench_runs(bench, tmp_path)
+
+
+SAPPHIRE_RAPIDS_CPUINFO = """processor\t: 0
+vendor_id\t: GenuineIntel
+cpu family\t: 6
+model\t\t: 143
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+stepping\t: 8
+flags\t\t: fpu sse2 avx avx2 fma avx512f avx512bw amx_bf16 amx_tile amx_int8
+
+processor\t: 1
+model name\t: another
+"""
+
+
+def test_the_bench_names_the_cpu_by_generation_and_the_kernels_vector_features():
+    """"AMD EPYC" alone names Zen 2 and Zen 3 alike (both ran the bench), so the bench's
+    ``machine`` gives family, model and stepping, and which vector paths the kernels can take."""
+    assert provenance.describe_cpu(SAPPHIRE_RAPIDS_CPUINFO) == (
+        "Intel(R) Xeon(R) Platinum 8480+ (family 6 model 143 stepping 8; avx2 fma avx512f amx_bf16)")
+    zen2 = SAPPHIRE_RAPIDS_CPUINFO.replace("flags\t\t: fpu sse2 avx avx2 fma avx512f avx512bw amx_bf16 amx_tile amx_int8",
+                                           "flags\t\t: fpu avx avx2 fma").replace("cpu family\t: 6", "cpu family\t: 23")
+    assert provenance.describe_cpu(zen2).endswith("(family 23 model 143 stepping 8; avx2 fma, no avx512f amx_bf16)")
+    assert provenance.describe_cpu("flags: sse2\n") == "(no avx2 fma avx512f amx_bf16)"
+    assert provenance.describe_cpu("") == ""
+    here = Path("/proc/cpuinfo").read_text()
+    flags = set(next(line for line in here.splitlines() if line.startswith("flags")).split(":", 1)[1].split())
+    assert ("no avx512f" in provenance.cpu_identity()) == ("avx512f" not in flags)
+    assert "family" in provenance.cpu_identity()
 
 
 def _check_the_spread_of_bench_runs(bench: dict, tmp_path: Path) -> None:

@@ -5,8 +5,8 @@ or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``; ``objnerf/train/mlp.py
 termination's density pass in rounds (``csrc/termination.cpp``), volume compositing
 (``csrc/compositing.cpp``) and the surface metrics'
 point-to-mesh distance (``csrc/distance.cpp``), compiled once with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY``
-(``make`` builds them at install time; a missing build is compiled on first use, about a
-minute). ``KEY`` hashes what the binary depends on: the CPU's instruction
+(``make`` builds them at install time; a missing build is compiled on first use, a few
+minutes, always by the environment's own ninja: :func:`environment_ninja_first`). ``KEY`` hashes what the binary depends on: the CPU's instruction
 set (the build uses ``-march=native``), the compiler, the flags, torch and the sources. So on a
 cluster of mixed nodes each kind of CPU gets its own build, and no node loads one made for
 instructions it lacks.
@@ -20,6 +20,7 @@ references run instead.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -75,6 +76,38 @@ def build_dir() -> Path:
     return BUILDS / build_key()
 
 
+def path_with_environment_ninja_first(path: str, environment_bin: Path) -> str:
+    """``PATH`` with ``environment_bin`` (where this Python's environment installs its scripts)
+    first, if that folder holds a ``ninja``; else ``path`` unchanged.
+
+    torch's build runs the first ``ninja`` on ``PATH``. Two of them keep build logs each
+    discards from the other (ninja 1.11's v5 log, 1.13's v7), so processes that found different
+    ones (a shell with the environment activated, ``make`` without) rebuilt every kernel in
+    turn, four minutes each time. The environment's own, which ``environment.lock`` pins, now
+    builds in every process.
+
+    >>> path_with_environment_ninja_first("/usr/bin:/bin", Path("/nonexistent/bin"))
+    '/usr/bin:/bin'
+    """
+    if not (environment_bin / "ninja").is_file():
+        return path
+    return os.pathsep.join([str(environment_bin), *(entry for entry in path.split(os.pathsep) if entry != str(environment_bin))])
+
+
+@contextlib.contextmanager
+def environment_ninja_first():
+    """:func:`path_with_environment_ninja_first` in ``os.environ`` while the block runs."""
+    before = os.environ.get("PATH")
+    os.environ["PATH"] = path_with_environment_ninja_first(before or os.defpath, Path(sys.executable).parent)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("PATH", None)
+        else:
+            os.environ["PATH"] = before
+
+
 @functools.cache
 def extension():
     """The compiled module, or None (with one warning) when it cannot be built here."""
@@ -84,8 +117,9 @@ def extension():
     folder = build_dir()
     folder.mkdir(parents=True, exist_ok=True)
     try:
-        return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(folder),
-                    extra_cflags=CFLAGS, extra_ldflags=LDFLAGS, verbose=False)
+        with environment_ninja_first():
+            return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(folder),
+                        extra_cflags=CFLAGS, extra_ldflags=LDFLAGS, verbose=False)
     except Exception as err:  # a missing compiler must not stop training: the reference still works
         build_error = f"{type(err).__name__}: {str(err).strip().splitlines()[-1] if str(err).strip() else err}"
         warnings.warn(f"fused kernels unavailable, using the plain PyTorch references ({build_error})")
