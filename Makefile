@@ -19,7 +19,7 @@ $(STAMP): environment.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps -r environment.lock
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(BIN)/python -c "import torch, bpy, pycolmap, snakemake, hydra, cv2, OpenEXR, skimage.measure, trimesh; print('environment ok: torch', torch.__version__)"
-	$(BIN)/python -m objnerf.train.fused   # compile the fused CPU kernels once (about a minute)
+	$(BIN)/python -m objnerf.train.fused   # compile the fused CPU kernels once (a few minutes)
 	touch $@
 
 reproduce: $(STAMP)
