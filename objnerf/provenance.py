@@ -34,15 +34,30 @@ def git_commit() -> str:
     return commit + ("-dirty" if dirty else "")
 
 
+def first_processor(cpuinfo: str) -> dict[str, str]:
+    """The fields of the first processor's block of a ``/proc/cpuinfo`` text.
+
+    >>> first_processor("processor: 0\\nmodel name: A\\n\\nprocessor: 1\\nmodel name: B")["model name"]
+    'A'
+    """
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block ends
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
 @functools.cache
 def cpu_model() -> str:
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        name = first_processor(Path("/proc/cpuinfo").read_text()).get("model name")
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        name = None
+    return name or platform.processor() or platform.machine()
 
 
 # the vector features the fused kernels choose between (csrc/; docs/performance.md), in the
@@ -53,20 +68,13 @@ KERNEL_FEATURES = ("avx2", "fma", "avx512f", "amx_bf16")
 def describe_cpu(cpuinfo: str) -> str:
     """The first processor of a ``/proc/cpuinfo`` text: its model name, family, model and
     stepping (a name such as "AMD EPYC" covers several generations), and which of the kernels'
-    vector features it has. A text without those fields gives what it has (maybe "").
+    vector features it has. A text without ``flags`` gives the name alone (maybe "").
 
     >>> describe_cpu("vendor_id: AuthenticAMD\\ncpu family: 23\\nmodel: 49\\nmodel name: AMD EPYC\\n"
     ...              "stepping: 0\\nflags: fpu avx avx2 fma\\n\\nprocessor: 1\\nmodel name: other")
     'AMD EPYC (family 23 model 49 stepping 0; avx2 fma, no avx512f amx_bf16)'
     """
-    fields: dict[str, str] = {}
-    for line in cpuinfo.splitlines():
-        if not line.strip():
-            if fields:
-                break  # the first processor's block ends
-            continue
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
+    fields = first_processor(cpuinfo)
     name = fields.get("model name", "")
     if "flags" not in fields:
         return name
