@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.objnerf-installed
 CORES ?= all
 
-.PHONY: env reproduce test bench bench-spread clean-results
+.PHONY: env reproduce test test-fast bench bench-spread clean-results
 
 env: $(STAMP)
 
@@ -19,7 +19,7 @@ $(STAMP): environment.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps -r environment.lock
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(BIN)/python -c "import torch, bpy, pycolmap, snakemake, hydra, cv2, OpenEXR, skimage.measure, trimesh; print('environment ok: torch', torch.__version__)"
-	$(BIN)/python -m objnerf.train.fused   # compile the fused CPU kernels once (a few minutes)
+	$(BIN)/python -m objnerf.kernels   # compile the fused CPU kernels once (a few minutes)
 	touch $@
 
 reproduce: $(STAMP)
@@ -29,10 +29,14 @@ reproduce: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# the fast tier (under 3 minutes): no test marked slow, none that renders with Blender
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow and not blender"
+
 bench: $(STAMP)
 	$(BIN)/python -m objnerf.bench out=results/bench.json
 
-# the bench BENCH_RUNS times in a row, then their median and spread beside issue 14's targets
+# the bench BENCH_RUNS times in a row, then their median and spread beside the performance targets
 BENCH_RUNS ?= 3
 bench-spread: $(STAMP)
 	for i in $$(seq $(BENCH_RUNS)); do $(BIN)/python -m objnerf.bench out=results/bench-$$i.json || exit 1; done

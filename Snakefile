@@ -1,5 +1,5 @@
 # objnerf workflow: `snakemake --cores all reproduce_all [--config profile=paper]`.
-# The study (experiments, axes, profiles) is read from conf/ by objnerf.workflow.
+# The study (experiments, axes, profiles) is read from objnerf/conf/ by objnerf.workflow.
 include: "workflow/rules/common.smk"
 include: "workflow/rules/render.smk"
 include: "workflow/rules/corrupt.smk"

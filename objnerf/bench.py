@@ -12,10 +12,9 @@ views at ``ttq_width`` x ``ttq_height``, 10 test views), then:
    process's largest resident memory by the end of this run (a default training run and its
    evaluations; the bench measures it before anything else can raise it).
 2. **Steady state** (``train_samples_per_s``, ``train_rays_per_s``): on that trained field, after
-   the occupancy grid has long settled, steps alternate between the default path, the plain
-   float32 reference and the default path with float32 MLPs, so that the machine's drift
-   cancels; medians of samples through the field (forward and backward) per second of whole
-   steps. ``mlp_bfloat16_speedup`` is the default over its float32-MLP twin (null without AMX).
+   the occupancy grid has long settled, steps alternate between the default path and the plain
+   float32 reference, so that the machine's drift cancels; medians of samples through the field
+   (forward and backward) per second of whole steps.
    ``grid_update_s``: one occupancy-grid refresh with each path.
 3. **Evaluation** of the trained field at the default ``eval.mesh`` settings: marching cubes
    (``mesh_extraction_s``) and the surface metrics with the fused distances and the numpy
@@ -44,9 +43,10 @@ import torch
 from omegaconf import DictConfig
 
 from objnerf import io, provenance
-from objnerf.cli import compose, plain, stage_main
-from objnerf.train.encoding import HashGridConfig
-from objnerf.train.field import make_encoding
+from objnerf.cli import compose, stage_main
+from objnerf.config import plain
+from objnerf.train.field.encoding import HashGridConfig
+from objnerf.train.field.nerf import make_encoding
 
 ENCODING_POINTS = 262144
 TTQ_MAE_CM, TTQ_IOU = 1.0, 0.95
@@ -83,7 +83,7 @@ def train_config(data: Path, steps: int, *overrides: str, obj: str = "cup") -> D
 
 
 def evaluate_now(cfg: DictConfig, trainer) -> dict:
-    from objnerf.train.evaluate import evaluate_run
+    from objnerf.evaluation.run import evaluate_run
 
     with tempfile.TemporaryDirectory() as scratch:
         metrics = evaluate_run(cfg, trainer, Path(scratch))
@@ -96,7 +96,7 @@ def paper_schedule(data: Path, steps: int, budget_s: float | None, check_every_s
     refresh); with ``budget_s``, evaluates every ``check_every_s`` training seconds until the
     quality targets are met or the budget is spent. Returns the trainer, the training seconds,
     the time to quality (None if not reached or not checked) and the checks made."""
-    from objnerf.train.trainer import Trainer, prepare
+    from objnerf.train.engine.trainer import Trainer, prepare
 
     cfg = train_config(data, steps)
     trainer = Trainer(cfg, prepare(cfg), torch.device("cpu"))
@@ -117,17 +117,12 @@ def paper_schedule(data: Path, steps: int, budget_s: float | None, check_every_s
     return trainer, trained, reached, checks
 
 
-PATHS = ("default", "reference", "default_float32_mlp")
+PATHS = ("default", "reference")
 
 
 def use_path(trainer, path: str) -> None:
     field = trainer.field
-    if path == "default":
-        field.use_kernels(True)
-    elif path == "reference":
-        field.use_kernels(False)
-    else:
-        field.use_kernels(True, mlp_dtype=torch.float32)
+    field.use_kernels(path == "default")
 
 
 def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
@@ -137,9 +132,8 @@ def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
     samples_per_s = {path: [] for path in PATHS}
     counts = []
     rays_per_s = {path: [] for path in PATHS}
-    paths = PATHS if trainer.field.fused and trainer.field.mlp_dtype != torch.float32 else PATHS[:2]
     for _ in range(steps_each):
-        for path in paths:
+        for path in PATHS:
             use_path(trainer, path)
             rays = trainer.rays_per_step
             start = time.perf_counter()
@@ -150,7 +144,7 @@ def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
             counts.append(samples)
             rays_per_s[path].append(rays / seconds)
     grid_s = {}
-    for path in PATHS[:2]:
+    for path in PATHS:
         use_path(trainer, path)
         times = []
         for _ in range(grid_repeats):
@@ -161,8 +155,7 @@ def steady_state(trainer, steps_each: int, grid_repeats: int) -> dict:
     use_path(trainer, "default")
     median = {path: statistics.median(v) for path, v in samples_per_s.items() if v}
     return {"samples": median, "samples_per_step": statistics.median(counts), "rays": {path: statistics.median(v) for path, v in rays_per_s.items() if v},
-            "grid": grid_s,
-            "bfloat16": median["default"] / median["default_float32_mlp"] if "default_float32_mlp" in median else None}
+            "grid": grid_s}
 
 
 def surface_metrics_seconds(cfg: DictConfig, trainer) -> dict:
@@ -170,10 +163,10 @@ def surface_metrics_seconds(cfg: DictConfig, trainer) -> dict:
     marching cubes on the density grid (``mesh_extraction_s``), then the surface metrics
     (``surface_metrics_s``) with the fused kernel's distances and with the numpy reference's,
     and the chamfer distance each gives (they must agree)."""
-    from objnerf import surface
+    from objnerf.evaluation import surface
+    from objnerf.evaluation.extract import density_level, extract_mesh
+    from objnerf.evaluation.run import FSCORE_THRESHOLDS_M, seen_by_training_views
     from objnerf.mesh import read_ply
-    from objnerf.train.evaluate import FSCORE_THRESHOLDS_M, seen_by_training_views
-    from objnerf.train.extract import density_level, extract_mesh
 
     settings, setup = cfg.eval.mesh, trainer.setup
     start = time.perf_counter()
@@ -191,7 +184,7 @@ def surface_metrics_seconds(cfg: DictConfig, trainer) -> dict:
 
 def encoding_throughput(implementation: str, repeats: int) -> float:
     """Points/s of the hash encoding's forward + backward, built from the composed default
-    config (``conf/train/default.yaml``: the paper's Table I)."""
+    config (``objnerf/conf/train/default.yaml``: the paper's Table I)."""
     torch.manual_seed(0)
     field_config = compose("train", ["data=unused", "object=unused", "out_dir=unused"]).train.field
     encoding = make_encoding(HashGridConfig(**plain(field_config)), implementation)
@@ -211,9 +204,9 @@ def adam_step_seconds(trainer, repeats: int) -> dict:
     every step, whatever its batch): ``default`` steps the rows points can reach (the encoding's
     live blocks), ``every_entry`` all of them; alternating, on copies, with one random
     gradient. Training no longer takes this step apart: the fused backward steps each level's
-    table while its gradient is in cache (``fused.TableStepInBackward``), so this is what that
+    table while its gradient is in cache (``encoding.TableStepInBackward``), so this is what that
     saves a pass over memory against, not a part of the step."""
-    from objnerf.train.optim import Adam
+    from objnerf.train.engine.optim import Adam
 
     encoding, cfg = trainer.field.encoding, trainer.cfg.train
     gradient = torch.randn(encoding.tables.shape, generator=torch.Generator().manual_seed(3)) * 1e-3
@@ -264,7 +257,6 @@ def run(cfg: DictConfig) -> dict:
     result["train_rays_per_s"] = {k: steady["rays"][k] for k in ("default", "reference")}
     result["grid_update_s"] = steady["grid"]
     result["adam_step_s"] = adam_step_seconds(trainer, 3 if quick else 15)
-    result["mlp_bfloat16_speedup"] = steady["bfloat16"]
     result["encoding_points_per_s"] = {label: encoding_throughput(implementation, 3 if quick else 5)
                                        for implementation, label in (("auto", "default"), ("reference", "reference"))}
     result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
@@ -285,8 +277,6 @@ def table(result: dict) -> str:
     rows.append(f"| mesh_extraction_s | {result['mesh_extraction_s']:.2f} | | |")
     d, r = result["adam_step_s"]["default"], result["adam_step_s"]["every_entry"]
     rows.append(f"| adam_step_s (reachable rows; every entry) | {d:.4f} | {r:.4f} | {r / d:.1f}x |")
-    speedup = result["mlp_bfloat16_speedup"]
-    rows.append(f"| mlp_bfloat16_speedup (same trainer, alternating) | {'n/a' if speedup is None else f'{speedup:.2f}x'} | | |")
     ttq = result["time_to_quality_s"]
     rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.1f}'} | | |")
     rows.append(f"| paper_schedule_s ({result['paper_schedule']['steps']} steps) | {result['paper_schedule_s']:.1f} | | |")

@@ -1,10 +1,10 @@
 """``python -m objnerf.bench_spread FILE.json FILE.json ...``: the median and spread of several
 bench runs (each written by ``python -m objnerf.bench out=FILE.json``), as a Markdown table with
-issue 14's targets beside the measures that have one. ``make bench-spread`` runs the bench three
+the performance targets beside the measures that have one. ``make bench-spread`` runs the bench three
 times in a row and prints this table.
 
 The bench's figures drift with the machine's load by tens of percent, so one run says little:
-the median of three or more, with the smallest and largest, is what the performance journal
+the median of three or more, with the smallest and largest, is what ``docs/performance.md``
 quotes. Runs from different machines or datasets are refused, since their spread would be the
 machines' difference, not the noise. A target is judged on the median, and only for full runs
 (the default schedule's steps; ``quick=true`` runs are smoke checks).
@@ -31,14 +31,14 @@ class Measure:
     label: str
     path: tuple[str, ...]  # keys into the bench's JSON
     digits: int  # decimals shown (0: thousands separated)
-    at_least: float | None = None  # issue 14's target: the median must be >= this ...
+    at_least: float | None = None  # the target: the median must be >= this ...
     at_most: float | None = None  # ... or <= this
     suffix: str = ""
     scale: float = 1.0  # shown as value x scale (fractions as percent)
     null_means: str = "not measured"  # what a null from the bench says
 
 
-# the bench's headline measures, in the order the journal lists them; the targets are issue 14's
+# the bench's headline measures, in the order docs/performance.md lists them, with their targets
 MEASURES = (
     Measure("train_samples_per_s, default", ("train_samples_per_s", "default"), 0, at_least=1.5e6),
     Measure("train_samples_per_s, reference", ("train_samples_per_s", "reference"), 0),
@@ -46,7 +46,6 @@ MEASURES = (
     Measure("samples a step, steady state", ("steady_state_samples_per_step",), 0),
     Measure("encoding_points_per_s, default", ("encoding_points_per_s", "default"), 0),
     Measure("encoding ratio (same run)", ("ratios", "encoding_points_per_s"), 1, suffix="x"),
-    Measure("mlp_bfloat16_speedup", ("mlp_bfloat16_speedup",), 2, suffix="x", null_means="no AMX here"),
     Measure("adam_step_s, reachable rows (the default)", ("adam_step_s", "default"), 4),
     Measure("adam_step_s, every entry", ("adam_step_s", "every_entry"), 4),
     Measure("grid_update_s (one refresh, not in the step)", ("grid_update_s", "default"), 3),
@@ -108,7 +107,7 @@ def load_runs(paths: list[Path]) -> list[dict]:
 
 
 def full_schedule_steps() -> int:
-    """The default schedule's steps (``conf/train/default.yaml``): runs with fewer were quick."""
+    """The default schedule's steps (``objnerf/conf/train/default.yaml``): runs with fewer were quick."""
     from objnerf.cli import compose
 
     return int(compose("train", ["data=unused", "object=unused", "out_dir=unused"]).train.steps)

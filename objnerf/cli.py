@@ -1,6 +1,6 @@
-"""How every stage becomes a Hydra app with CONTRACT.md's error behaviour.
+"""How every stage becomes a Hydra app with docs/interface.md's error behaviour.
 
-``python -m objnerf.STAGE key=value ...`` composes ``conf/STAGE.yaml`` against the structured
+``python -m objnerf.STAGE key=value ...`` composes ``objnerf/conf/STAGE.yaml`` against the structured
 configs of :mod:`objnerf.config`, runs the stage, and turns an :class:`ObjnerfError` into one line
 on stderr and exit status 2 (no traceback; the stage has already removed anything partial).
 """
@@ -12,12 +12,12 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from objnerf import config as schemas
 from objnerf.errors import ObjnerfError
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+CONF_DIR = Path(__file__).resolve().parent / "conf"  # package data: found in a wheel install too
 EXIT_BAD_INPUT = 2
 
 
@@ -58,23 +58,3 @@ def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         cfg = hydra_compose(config_name=config_name, overrides=list(overrides or []))
     return cfg
-
-
-def plain(cfg: DictConfig) -> dict[str, Any]:
-    """A resolved config as plain containers (for JSON provenance and metrics)."""
-    return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]
-
-
-def flatten(config: dict, prefix: str = "") -> dict:
-    """Nested config containers as one level of dotted keys.
-
-    >>> flatten({"train": {"steps": 2, "field": {"levels": 16}}})
-    {'train.steps': 2, 'train.field.levels': 16}
-    """
-    flat = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            flat.update(flatten(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat

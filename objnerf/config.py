@@ -1,8 +1,8 @@
 """Structured configs: the type of every key a stage accepts.
 
-The values live in ``conf/`` (one YAML per option of a group); the dataclasses here only say
+The values live in ``objnerf/conf/`` (one YAML per option of a group); the dataclasses here only say
 which keys exist and what type each has, so that ``cameras.raduis=1`` or ``train.steps=abc``
-fails before any work starts. Each ``conf/GROUP/OPTION.yaml`` starts with
+fails before any work starts. Each ``objnerf/conf/GROUP/OPTION.yaml`` starts with
 ``defaults: [OPTION_schema, _self_]`` to pick its schema from :func:`register`.
 
 Range checks (``n_train >= 1``, ``0 < target_iou <= 1``) are done by the stages, which know what
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 # ----------------------------------------------------------------------------- scene
 
@@ -76,7 +76,7 @@ class ConstrainedCameras:
 @dataclass
 class SensorSettings:
     """A real RGB camera's imperfections (``objnerf/render/sensor.py``), used when
-    ``render.realistic``; ``conf/render/default.yaml`` gives each value's source."""
+    ``render.realistic``; ``objnerf/conf/render/default.yaml`` gives each value's source."""
 
     exposure_ms: float = MISSING
     camera_speed: float = MISSING  # m/s along the trajectory
@@ -327,7 +327,7 @@ class BenchApp:
 @dataclass
 class ReportApp:
     step: str = MISSING  # aggregate | figures | user
-    study: str = MISSING  # the workflow profile (conf/profile/NAME.yaml) whose runs to report
+    study: str = MISSING  # the workflow profile (objnerf/conf/profile/NAME.yaml) whose runs to report
     results: str = MISSING
 
 
@@ -382,3 +382,23 @@ def register() -> None:
             store.store(group=group, name=f"{option}_schema", node=schema)
     for app, schema in APPS.items():
         store.store(name=f"{app}_schema", node=schema)
+
+
+def plain(cfg: DictConfig) -> dict[str, Any]:
+    """A resolved config as plain containers (for JSON provenance and metrics)."""
+    return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]
+
+
+def flatten(config: dict, prefix: str = "") -> dict:
+    """Nested config containers as one level of dotted keys.
+
+    >>> flatten({"train": {"steps": 2, "field": {"levels": 16}}})
+    {'train.steps': 2, 'train.field.levels': 16}
+    """
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            flat.update(flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat

@@ -1,4 +1,4 @@
-"""The dataset folder of CONTRACT.md: typed records, a validating loader and an atomic writer.
+"""The dataset folder of docs/interface.md: typed records, a validating loader and an atomic writer.
 
 A dataset is a folder holding ``transforms.json`` (nerfstudio's layout plus our keys) and the
 images, z-depth maps and instance maps it names. Paths in the file are relative to that folder
@@ -29,7 +29,7 @@ DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics in pixels; pixel centres at +0.5 (CONTRACT.md)."""
+    """Pinhole intrinsics in pixels; pixel centres at +0.5 (docs/interface.md)."""
 
     fl_x: float
     fl_y: float

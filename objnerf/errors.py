@@ -1,6 +1,6 @@
 """The one error type a stage reports to its user.
 
-CONTRACT.md: bad input ends a stage with a non-zero exit and *one line* naming the file or key
+docs/interface.md: bad input ends a stage with a non-zero exit and *one line* naming the file or key
 and what is wrong. Every check in the package raises :class:`ObjnerfError` with such a line;
 :func:`objnerf.cli.stage_main` turns it into that exit. Anything else escaping a stage is a bug
 and keeps its traceback.
@@ -19,7 +19,7 @@ class ObjnerfError(Exception):
 
 
 class DatasetError(ObjnerfError):
-    """A dataset folder that does not follow CONTRACT.md ("Dataset folder")."""
+    """A dataset folder that does not follow docs/interface.md ("Dataset folder")."""
 
 
 class ConfigError(ObjnerfError):

@@ -1,4 +1,4 @@
-"""Rigid transforms and pinhole cameras in the CONTRACT.md conventions.
+"""Rigid transforms and pinhole cameras in the docs/interface.md conventions.
 
 Camera-to-world matrices follow OpenGL / Blender / nerfstudio: the camera looks down its -Z axis,
 +Y is up, +X is right. Pixel (u, v) counts from the top-left corner and its centre is at

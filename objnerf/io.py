@@ -1,6 +1,6 @@
 """File I/O shared by every stage: images, depth, instance maps, JSON, and atomic folders.
 
-Stages write their output folder completely or not at all (CONTRACT.md): everything goes into
+Stages write their output folder completely or not at all (docs/interface.md): everything goes into
 a hidden sibling folder first and is renamed into place only once it is whole. A sibling, so that
 a relative path from the final folder to some other folder is the same string from the temporary
 one, and so that the rename stays on one file system.

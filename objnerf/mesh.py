@@ -2,7 +2,7 @@
 
 A :class:`TriMesh` is ``vertices`` (V x 3 float64, metres) and ``faces`` (F x 3 int, counter-
 clockwise seen from outside where a mesh is closed). Ground-truth meshes are written as binary
-PLY in the world frame (CONTRACT.md, ``meshes/NAME.ply``).
+PLY in the world frame (docs/interface.md, ``meshes/NAME.ply``).
 """
 
 from __future__ import annotations

@@ -109,7 +109,7 @@ def set_threads(threads: int) -> int:
 
 
 def compute_record(device: torch.device, fused: bool, mlp_dtype: torch.dtype) -> dict[str, object]:
-    """CONTRACT.md's ``compute``: where and how a run's numbers were computed."""
+    """docs/interface.md's ``compute``: where and how a run's numbers were computed."""
     return {"device": str(device), "kernels": "fused" if fused else "reference",
             "mlp_dtype": str(mlp_dtype).removeprefix("torch."), "threads": torch.get_num_threads(),
             "torch": torch.__version__, "cpu": cpu_model()}

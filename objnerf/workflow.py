@@ -1,8 +1,8 @@
-"""The study as data: experiments (``conf/experiment``) and profiles (``conf/profile``) expanded
+"""The study as data: experiments (``objnerf/conf/experiment``) and profiles (``objnerf/conf/profile``) expanded
 into the datasets and training runs they need, and the stage arguments of each.
 
 The Snakefile asks this module what to build; the report asks it what was built. Neither
-repeats an axis: they live in ``conf/`` only.
+repeats an axis: they live in ``objnerf/conf/`` only.
 
 Paths (under the results folder):
 
@@ -18,8 +18,10 @@ Paths (under the results folder):
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -27,9 +29,8 @@ from typing import Any, Optional
 from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from objnerf.cli import flatten
-
-CONF = Path(__file__).resolve().parent.parent / "conf"
+from objnerf.cli import CONF_DIR as CONF
+from objnerf.config import flatten
 
 
 @dataclass
@@ -66,7 +67,7 @@ class Profile:
     train: dict[str, Any] = field(default_factory=dict)
     eval: dict[str, Any] = field(default_factory=dict)
     experiments: dict[str, Any] = field(default_factory=dict)
-    only: Optional[list[str]] = None  # run just these experiments (default: all of conf/experiment)
+    only: Optional[list[str]] = None  # run just these experiments (default: all of objnerf/conf/experiment)
 
 
 def profiles() -> list[str]:
@@ -74,7 +75,7 @@ def profiles() -> list[str]:
 
 
 def profile_file(name: str) -> Path:
-    """``conf/profile/NAME.yaml``, or a user's own profile given as a path to a YAML file."""
+    """``objnerf/conf/profile/NAME.yaml``, or a user's own profile given as a path to a YAML file."""
     if name.endswith((".yaml", ".yml")):
         path = Path(name)
         if not path.is_file():
@@ -308,3 +309,33 @@ def user_train_args(scene: UserScene, has_depth: bool, threads: int = 0) -> list
     """One object's run on the ingested scene: scored on its held-out frames, with the depth loss
     exactly when the capture has depth; the user's overrides last, so they win."""
     return ["eval.split=test", f"train.depth={has_depth}", f"train.threads={threads}", *scene.train]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m objnerf.workflow job-args PROFILE SPLIT RUN``: the overrides the workflow's
+    training job RUN of PROFILE passes to ``python -m objnerf.train`` (one thread), to time or
+    debug that one job by hand outside Snakemake, e.g.::
+
+        python -m objnerf.train data=results/datasets/single-cup-r1.1/poses_ideal__masks_ideal \\
+            out_dir=OUT $(python -m objnerf.workflow job-args study test cup_v100_d1_x0_s0)
+
+    RUN is a run folder's name (``OBJECT_vVIEWS_dDEPTH_xEXTRINSICS_sSEED[_robust]``).
+    """
+    parser = argparse.ArgumentParser(prog="python -m objnerf.workflow", description="The study's jobs, for use by hand.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    job = commands.add_parser("job-args", help="the overrides of one training job of a profile")
+    job.add_argument("profile", help="a profile of objnerf/conf/profile, or a path to a profile YAML")
+    job.add_argument("split", choices=["test", "train"], help="the split the run is scored on")
+    job.add_argument("run", help="a run folder's name, e.g. cup_v100_d1_x0_s0")
+    args = parser.parse_args(argv)
+    try:
+        profile, _ = load_profile(args.profile)
+        print(" ".join(train_args(args.split, args.run, profile, threads=1)))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

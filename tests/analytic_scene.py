@@ -139,7 +139,7 @@ def loose_box(tight: np.ndarray, growth: float) -> np.ndarray:
 
 
 def write_analytic_scene(out_dir: Path, spec: SceneSpec = SceneSpec()) -> Path:
-    """Ray-cast the scene and write it as a dataset folder (CONTRACT.md) at ``out_dir``."""
+    """Ray-cast the scene and write it as a dataset folder (docs/interface.md) at ``out_dir``."""
     rng = np.random.default_rng(spec.seed)
     focal = 0.5 * spec.width / np.tan(np.deg2rad(spec.fov_deg) / 2)
     intrinsics = Intrinsics(fl_x=focal, fl_y=focal, cx=spec.width / 2, cy=spec.height / 2, w=spec.width, h=spec.height)

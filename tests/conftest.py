@@ -1,4 +1,6 @@
-"""Shared fixtures: tiny datasets made in numpy (no Blender) for tests of the format itself."""
+"""Shared fixtures: tiny datasets made in numpy (no Blender) for tests of the format itself, and
+renders made once a session with the real Blender (each test that uses one is marked ``blender``,
+so ``make test-fast`` leaves it out)."""
 
 from __future__ import annotations
 
@@ -97,3 +99,28 @@ def cup_close(tmp_path_factory) -> Path:
     return render_once(tmp_path_factory, "cup", "scene.object=cup", "cameras.radius=0.22", "cameras.n_train=8",
                        "cameras.n_test=2", "render.width=64", "render.height=48", "render.samples=2",
                        "render.texture_size=128")
+
+
+class CountingRounds:
+    """The fused extension, recording (marched, evaluated) samples of each early-termination
+    pass in rounds (``density_in_rounds``)."""
+
+    def __init__(self, extension):
+        self.extension, self.calls = extension, []
+
+    def __getattr__(self, name):
+        return getattr(self.extension, name)
+
+    def density_in_rounds(self, *args):
+        result = self.extension.density_in_rounds(*args)
+        self.calls.append((len(args[2]), int(result[3].sum())))
+        return result
+
+
+BLENDER_FIXTURES = {"diorama", "diorama_sequence", "cup_close", "amodal_diorama", "realistic_diorama"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.blender)

@@ -2,8 +2,8 @@
 ray-cast exactly in numpy (``tests/analytic_scene.py``).
 
 It guards the trainer independently of the render stage. The dark box is the case that once
-trained into a half-transparent black fog under the paper's loss (``objnerf/train/losses.py``,
-:func:`~objnerf.train.losses.surface_colour_error` says why).
+trained into a half-transparent black fog under the paper's loss (``objnerf/train/engine/losses.py``,
+:func:`~objnerf.train.engine.losses.surface_colour_error` says why).
 """
 
 from __future__ import annotations
@@ -18,10 +18,12 @@ import torch
 from objnerf import io
 from objnerf.cli import compose
 from objnerf.dataset import load_dataset
-from objnerf.train.trainer import Trainer, prepare
-from objnerf.train.evaluate import render_view
+from objnerf.evaluation.run import render_view
+from objnerf.train.engine.trainer import Trainer, prepare
 from tests.analytic_scene import CRATE, CRATE_ID, LOOK_AT, cast, write_analytic_scene
 from tests.conftest import run_stage
+
+pytestmark = pytest.mark.slow  # each trains a field to convergence on the analytic scene
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +98,7 @@ def test_every_object_trains(analytic_scene, tmp_path, name):
 def test_evaluation_scores_against_the_amodal_truth_unless_told_not_to(analytic_scene):
     """``eval.amodal``: the crate's full silhouette where the sphere hides part of it, and the
     visible instance map when switched off (what evaluation scored before amodal truth)."""
-    from objnerf.train.evaluate import evaluation_truth
+    from objnerf.evaluation.run import evaluation_truth
 
     dataset = load_dataset(analytic_scene)
     crate = dataset.object_named("crate")
@@ -117,7 +119,7 @@ def test_evaluation_scores_against_the_amodal_truth_unless_told_not_to(analytic_
 def test_test_views_are_rendered_at_their_estimated_pose_unless_told_not_to(analytic_scene):
     import dataclasses
 
-    from objnerf.train.evaluate import view_pose
+    from objnerf.evaluation.run import view_pose
 
     frame = load_dataset(analytic_scene).split("test")[0]
     moved = frame.gt_transform_matrix.copy()

@@ -1,4 +1,4 @@
-"""The dataset format (CONTRACT.md, "Dataset folder"): round trip, every validation rule, the
+"""The dataset format (docs/interface.md, "Dataset folder"): round trip, every validation rule, the
 atomic writer, and nerfstudio's field layout."""
 
 from __future__ import annotations

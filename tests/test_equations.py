@@ -1,4 +1,4 @@
-"""The paper's equations as functions (``objnerf/train/losses.py``, ``objnerf/metrics.py``), the
+"""The paper's equations as functions (``objnerf/train/engine/losses.py``, ``objnerf/evaluation/image.py``), the
 occupancy grid's update rule, and the point-to-triangle distance, each against values worked out
 by hand or by a slow independent computation."""
 
@@ -12,11 +12,12 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from objnerf import metrics
+from objnerf.evaluation import image as metrics
+from objnerf.evaluation.run import RenderedView, pooled_metrics, score_view
 from objnerf.mesh import point_triangle_distance
-from objnerf.train import losses
-from objnerf.train.evaluate import RenderedView, pooled_metrics, score_view
-from objnerf.train.render import OccupancyGrid, RenderedRays
+from objnerf.train.engine import losses
+from objnerf.train.renderer import RenderedRays
+from objnerf.train.sampling.occupancy import OccupancyGrid
 
 
 def rendered(colour, surface_colour, opacity, depth, final_transmittance) -> RenderedRays:
@@ -61,7 +62,7 @@ def test_positive_opacity_term_keeps_its_pull_on_an_empty_ray():
     the paper's colour error with respect to ``x`` vanishes like ``O`` as the ray empties; that of
     ``-log O`` tends to -1 (float64, against the closed form ``d(-log O)/dx = -(1 - O) s / O`` with
     ``s = sum sigma_i delta_i``, ``O = 1 - exp(-s)``)."""
-    from objnerf.train.render import compositing_weights, sum_by_ray
+    from objnerf.train.volrend import compositing_weights, sum_by_ray
 
     def gradients(x: float) -> tuple[float, float, float]:
         raw = torch.tensor([x, x], dtype=torch.float64, requires_grad=True)
@@ -96,7 +97,7 @@ def test_depth_term_needs_a_positive_opaque_ray_with_depth():
 def test_surface_colour_term_reaches_the_colours_only():
     """Through :func:`render_rays`' surface colour, the gradient reaches the sample colours but
     not the densities (its weights are constants)."""
-    from objnerf.train.render import compositing_weights, sum_by_ray
+    from objnerf.train.volrend import compositing_weights, sum_by_ray
 
     sigmas = torch.tensor([2.0, 5.0], requires_grad=True)
     colours = torch.tensor([[0.2, 0.2, 0.2], [0.8, 0.8, 0.8]], requires_grad=True)
@@ -296,7 +297,7 @@ def test_adam_matches_torch_optim_bitwise(fused: bool):
     state dict that each loads from the other."""
     import torch.optim
 
-    from objnerf.train.optim import Adam
+    from objnerf.train.engine.optim import Adam
 
     generator = torch.Generator().manual_seed(0)
     start = [torch.randn(1000, 2, generator=generator), torch.randn(7, generator=generator)]
@@ -357,13 +358,13 @@ def test_the_encodings_backward_takes_the_tables_adam_step(betas: tuple[float, f
     multiple of 8 (torch steps the rest), rows beyond them untouched, no gradient left on the
     tables, and a second backward in one step refused. A beta1 below 0.5 takes torch's other
     lerp."""
-    from objnerf.train import fused
-    from objnerf.train.encoding import HashGridConfig
-    from objnerf.train.optim import Adam
+    from objnerf import kernels
+    from objnerf.train.engine.optim import Adam
+    from objnerf.train.field.encoding import HashGridConfig, HashGridFused
 
-    assert fused.available(), "the fused extension must build here (make builds it at install time)"
+    assert kernels.available(), "the fused extension must build here (make builds it at install time)"
     config = HashGridConfig(levels=4, log2_table_size=12, features_per_level=2, base_resolution=4, finest_resolution=64)
-    in_backward, plain = fused.HashGridFused(config), fused.HashGridFused(config)
+    in_backward, plain = HashGridFused(config), HashGridFused(config)
     plain.tables.data.copy_(in_backward.tables.data)
     live = in_backward.live_blocks()
     assert [block.stop * 2 % 8 for _, block in live[:2]] == [2, 6] and live[2][1].stop == 4096  # 5^3, 11^3 corners; hashed
@@ -425,8 +426,8 @@ def test_adam_live_blocks_change_nothing_but_the_work():
     """The fused step over a hash encoding's live blocks only (its dense levels' reachable rows)
     gives bitwise the parameters and moments of the step over every entry, for gradients from
     real encodings; a gradient outside the blocks would show (it is the blocks' promise)."""
-    from objnerf.train.encoding import HashGridConfig, HashGridReference
-    from objnerf.train.optim import Adam
+    from objnerf.train.engine.optim import Adam
+    from objnerf.train.field.encoding import HashGridConfig, HashGridReference
 
     torch.manual_seed(0)
     config = HashGridConfig(levels=3, log2_table_size=8, features_per_level=2, base_resolution=2, finest_resolution=12)

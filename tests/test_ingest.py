@@ -290,6 +290,7 @@ def test_the_round_trip_keeps_the_dataset(exported: dict[str, Path], cup_close: 
         assert np.abs(io.read_depth(ingested.depth_path) - io.read_depth(original.depth_path)).max() <= 0.0005 + 1e-6
 
 
+@pytest.mark.slow
 def test_training_on_the_round_trip_matches_training_on_the_render(exported: dict[str, Path], cup_close: Path, tmp_path: Path):
     """The same run on the render and on its COLMAP round trip: both meet the overfit test's bars,
     and their metrics differ by no more than the box (found, not given) explains."""

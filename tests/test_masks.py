@@ -11,8 +11,8 @@ import pytest
 
 from objnerf import io
 from objnerf.dataset import load_dataset
+from objnerf.evaluation.image import mask_iou as iou
 from objnerf.masks.noise import corrupt_instances
-from objnerf.metrics import mask_iou as iou
 from tests.conftest import run_stage
 
 

@@ -10,9 +10,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from objnerf.dataset import DatasetWriter, derive, load_dataset
+from objnerf.evaluation.poses import (
+    Similarity,
+    align_poses,
+    aligned_pose_error_summary,
+    fit_pose_rigid,
+    pose_error_summary,
+    rotation_errors_deg,
+    translation_errors,
+)
 from objnerf.geometry import look_at
-from objnerf.poses.metrics import (Similarity, align_poses, aligned_pose_error_summary, fit_pose_rigid,
-                                   pose_error_summary, rotation_errors_deg, translation_errors)
 from objnerf.poses.noise import perturb_poses
 from tests.conftest import run_stage
 
@@ -156,8 +163,8 @@ def test_registering_test_frames_leaves_the_training_poses_unchanged(diorama_seq
 
 
 def test_structure_from_motion_fails_cleanly_without_texture(tmp_path: Path):
-    from tests.conftest import write_tiny_dataset
     from objnerf import io
+    from tests.conftest import write_tiny_dataset
 
     data = write_tiny_dataset(tmp_path / "plain", n_frames=6)
     for frame in load_dataset(data).frames:
@@ -299,7 +306,7 @@ def test_the_quality_check_accepts_a_good_model_and_rejects_broken_ones():
 
     from objnerf.poses.quality import QualityThresholds, measure_quality, quality_failures
 
-    limits = QualityThresholds.from_config(OmegaConf.load(Path(__file__).parent.parent / "conf/poses/sfm.yaml"))
+    limits = QualityThresholds.from_config(OmegaConf.load(Path(__file__).parent.parent / "objnerf/conf/poses/sfm.yaml"))
     s = np.linspace(-0.6, 0.6, 20)
     sweep = np.stack([0.6 * np.sin(s), -0.6 * np.cos(s), 0.3 + 0.05 * s], axis=1)  # a smooth arc, in order
     points = np.random.default_rng(1).uniform(-0.1, 0.1, (60, 3))
@@ -332,7 +339,7 @@ def test_a_model_that_fails_the_quality_check_is_mapped_again(diorama_sequence: 
 
     verdicts = [["forced failure"]]
     monkeypatch.setattr(sfm, "quality_failures", lambda *args: verdicts.pop() if verdicts else quality_failures(*args))
-    cfg = OmegaConf.load(Path(__file__).parent.parent / "conf/poses/sfm.yaml")
+    cfg = OmegaConf.load(Path(__file__).parent.parent / "objnerf/conf/poses/sfm.yaml")
     cfg.threads = 1
     dataset = load_dataset(diorama_sequence)
     result = sfm.estimate_poses(dataset, dataset.split("train"), cfg, workdir=tmp_path / "work", seed=2)

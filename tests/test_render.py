@@ -170,6 +170,7 @@ def test_amodal_truth_holds_the_visible_object_and_what_hides_it(amodal_diorama:
     assert max(hidden.values()) > 0, f"no object is hidden anywhere in the test views: {hidden}"
 
 
+@pytest.mark.blender
 def test_a_single_object_scene_has_no_amodal_truth(tmp_path: Path):
     out = tmp_path / "single"
     result = run_stage("objnerf.render", f"out_dir={out}", "scene=single", "scene.object=cup", "cameras.n_train=1",
@@ -183,7 +184,7 @@ RESTORE_CHECK = """
 import sys
 import numpy as np
 from objnerf.cli import compose
-from objnerf.render import __main__ as stage, shapes
+from objnerf.render import shapes, stage
 from objnerf.render.cameras import constrained_rig, intrinsics_for
 
 cfg = compose("render", ["out_dir=x", "scene=diorama", "cameras=constrained", "render.width=32",

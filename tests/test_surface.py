@@ -9,13 +9,19 @@ import pytest
 import torch
 import trimesh
 
+from objnerf import kernels
 from objnerf.dataset import Intrinsics
+from objnerf.evaluation.extract import density_grid, density_level, extract_mesh
+from objnerf.evaluation.surface import (
+    distance_to_mesh,
+    distance_to_mesh_by_centroids,
+    fscore,
+    observed,
+    sample_surface,
+    surface_metrics,
+)
 from objnerf.geometry import look_at
 from objnerf.mesh import TriMesh, point_triangle_distance
-from objnerf.surface import (distance_to_mesh, distance_to_mesh_by_centroids, fscore, observed, sample_surface,
-                             surface_metrics)
-from objnerf.train import fused
-from objnerf.train.extract import density_grid, density_level, extract_mesh
 
 THRESHOLDS = {"fscore_5mm": 0.005, "fscore_1cm": 0.01}
 
@@ -39,7 +45,7 @@ def test_distance_to_mesh_is_the_brute_force_distance(distance):
     """Points near and far from a fine sphere and a coarse box (large triangles, so that the
     nearest centroids are often not the nearest triangles): the same as every triangle tried,
     by the fused kernel's hierarchy and by the numpy reference's centroid search."""
-    assert fused.available(), fused.build_error  # else distance_to_mesh would be the reference again
+    assert kernels.available(), kernels.build_error  # else distance_to_mesh would be the reference again
     rng = np.random.default_rng(0)
     for mesh in (sphere(0.05, subdivisions=3), box(0.1)):
         points = np.concatenate([sample_surface(mesh, 300, 1) + rng.normal(0, 0.003, (300, 3)),
@@ -48,6 +54,7 @@ def test_distance_to_mesh_is_the_brute_force_distance(distance):
                                    rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_bvh_distance_is_exact_for_floaters_on_a_fine_mesh():
     """A finely divided sphere (82 k small triangles, as marching cubes makes) and points up to a
     metre away, where the centroid search gives up at 1024 neighbours and keeps an upper bound:

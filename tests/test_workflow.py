@@ -16,6 +16,8 @@ import pytest
 from objnerf import workflow as study
 from tests.conftest import REPO
 
+pytestmark = pytest.mark.slow  # every test here runs Snakemake, most of them the whole tiny DAG
+
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
 
 
@@ -27,7 +29,7 @@ def test_experiments_expand_from_conf_only():
     profile, experiments = study.load_profile("paper")
     runs = study.all_runs(experiments)
     baseline = [r for r in runs if r.experiment == "baseline"]
-    assert len(baseline) == 4 * 5 * 2 * 2  # objects x views x depth x radius (conf/experiment/baseline.yaml)
+    assert len(baseline) == 4 * 5 * 2 * 2  # objects x views x depth x radius (objnerf/conf/experiment/baseline.yaml)
     pose = [r for r in runs if r.experiment == "pose_noise"]
     assert len(pose) == 4 * (6 + 5) * 2 * 2 * 2  # translation and rotation swept separately, zero shared; x radius
     assert {r.scene.rsplit("-r", 1)[1] for r in runs if r.experiment in ("pose_noise", "instance_noise")} == {"0.6", "1.1"}
@@ -200,7 +202,7 @@ def test_config_typos_fail_before_any_job(tmp_path: Path):
     typo = snakemake("-n", "reproduce_all", "--config", "profle=paper", f"results={tmp_path / 'a'}")
     assert typo.returncode != 0 and "'profle' was unexpected" in typo.stdout + typo.stderr
     profile = tmp_path / "mine.yaml"
-    tiny = (REPO / "conf" / "profile" / "tiny.yaml").read_text()
+    tiny = (REPO / "objnerf" / "conf" / "profile" / "tiny.yaml").read_text()
     profile.write_text(tiny.replace("  steps: 30", "  stpes: 30"))
     stage_typo = snakemake("-n", "reproduce_all", "--config", f"profile={profile}", f"results={tmp_path / 'b'}")
     assert stage_typo.returncode != 0 and "train.stpes" in stage_typo.stdout + stage_typo.stderr

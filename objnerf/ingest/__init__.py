@@ -2,7 +2,7 @@
 
 A capture is what a user brings: images with camera poses and intrinsics (a COLMAP model or a
 nerfstudio ``transforms.json``), one instance map per image from any segmenter, optionally depth.
-Ingest turns it into a dataset folder of CONTRACT.md:
+Ingest turns it into a dataset folder of docs/interface.md:
 
 1. :mod:`~objnerf.ingest.capture` reads the poses and cameras into one convention
    (camera-to-world, OpenGL axes);

@@ -1,6 +1,6 @@
 """Bring every image of a capture into one pinhole camera without distortion.
 
-A dataset has one set of intrinsics and no distortion (CONTRACT.md). A capture may have lens
+A dataset has one set of intrinsics and no distortion (docs/interface.md). A capture may have lens
 distortion, or different intrinsics per frame. Each image is resampled into the *target* camera
 (the first frame's focal lengths, principal point and size): for a target pixel centre ``(u, v)``
 the ray ``((u - cx) / fx, (v - cy) / fy, 1)`` goes through the source camera's own projection

@@ -2,7 +2,7 @@
 
 Both readers give a :class:`Capture`: per image, its file, its camera (a ``pycolmap.Camera``, so
 that every distortion model COLMAP knows is handled by COLMAP's own code) and its
-camera-to-world pose in the OpenGL axes of CONTRACT.md (looks down -Z, +Y up).
+camera-to-world pose in the OpenGL axes of docs/interface.md (looks down -Z, +Y up).
 
 - COLMAP stores ``cam_from_world`` (world-to-camera) in OpenCV axes (looks down +Z, +Y down):
   ``c2w = inverse(cam_from_world)`` with its Y and Z columns negated.

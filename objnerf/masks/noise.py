@@ -16,11 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-
 MIN_RADIUS_FRACTION, MAX_RADIUS_FRACTION = 0.05, 0.25
 MAX_PATCHES = 20000
-
-
 
 
 def boundary_points(mask: np.ndarray) -> np.ndarray:

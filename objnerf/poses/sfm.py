@@ -29,7 +29,7 @@ import numpy as np
 
 from objnerf.dataset import Dataset, Frame, Intrinsics
 from objnerf.errors import ConfigError, ObjnerfError
-from objnerf.poses.metrics import align_poses
+from objnerf.evaluation.poses import align_poses
 from objnerf.poses.quality import ModelQuality, QualityThresholds, measure_quality, quality_failures
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])  # COLMAP cameras look down +Z with +Y down

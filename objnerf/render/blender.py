@@ -5,7 +5,7 @@ view is rendered to one multi-layer EXR whose parts are Combined (linear RGB), D
 metres) and Object Index (each object's ``pass_index``: its instance id, 0 for the room).
 
 The pixel filter is shrunk to a point so that every sample goes through the pixel centre: colour,
-depth and instance id then describe the same ray, the one CONTRACT.md's pinhole model casts
+depth and instance id then describe the same ray, the one docs/interface.md's pinhole model casts
 (pixel centres at +0.5). The price is aliased edges in the RGB, which SIFT does not mind.
 
 Amodal truth (one object as if the others were absent) is a second, cheap render of the same

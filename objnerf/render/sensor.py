@@ -37,7 +37,7 @@ FAR_DEPTH = 1e3  # metres: where a pixel without a surface is taken to be (only 
 
 @dataclass(frozen=True)
 class SensorModel:
-    """The camera's figures: ``conf/render/default.yaml`` (``render.sensor``) says where each
+    """The camera's figures: ``objnerf/conf/render/default.yaml`` (``render.sensor``) says where each
     default comes from."""
 
     exposure_ms: float  # shutter open time

@@ -1,4 +1,4 @@
-# Loads and validates the workflow config: which profile (conf/profile/NAME.yaml) to run, and
+# Loads and validates the workflow config: which profile (objnerf/conf/profile/NAME.yaml) to run, and
 # from it (objnerf.workflow) every dataset and training run. No axis is written here.
 import sys
 from pathlib import Path

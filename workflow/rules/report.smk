@@ -36,6 +36,7 @@ rule report:
         surface=RESULTS / "report" / "surface.md",
         qualitative=report(RESULTS / "report" / "qualitative.png", caption="../../workflow/report/qualitative.rst", category="Figures"),
         qualitative_svg=RESULTS / "report" / "qualitative.svg",
+        findings=RESULTS / "report" / "findings.md",
     log:
         RESULTS / "logs" / "report.log",
     benchmark:

@@ -1,0 +1,1 @@
+"""The training engine: the trainer, its optimiser, losses, ray pool and schedules."""
