@@ -8,8 +8,8 @@ start, data loading, training, evaluation and mesh), its training seconds and it
 then the batch's wall time per job: a study of such jobs takes about that per job on this
 machine. For example, two paper-profile jobs, then the same job alone on two threads::
 
-    python benchmarks/study_pace.py results/bench-data/cup-640x480-100-50 paper cup_v100_d1_x0_s0
-    python benchmarks/study_pace.py results/bench-data/cup-640x480-100-50 paper cup_v100_d1_x0_s0 1 2
+    python benchmarks/study_pace.py results/bench-data/cup-640x480-100-50 paper cup_v100_d1_x0_s0_paper
+    python benchmarks/study_pace.py results/bench-data/cup-640x480-100-50 paper cup_v100_d1_x0_s0_paper 1 2
 
 The jobs write to a temporary folder, removed afterwards.
 """

@@ -221,6 +221,7 @@ class TrainSettings:
     robust: RobustMasks = field(default_factory=RobustMasks)
     n_views: Optional[int] = MISSING  # null: every training view; else the first n_views
     depth: bool = MISSING
+    rgb_loss: str = MISSING  # norm: the paper's ||e_rgb||_2 per ray; huber: Instant-NGP's per-channel Huber
     depth_weight: float = MISSING
     surface_colour_weight: float = MISSING  # ours; 0 = the paper's loss
     positive_opacity_weight: float = MISSING  # ours; 0 = the paper's loss
@@ -329,6 +330,7 @@ class ReportApp:
     step: str = MISSING  # aggregate | figures | user
     study: str = MISSING  # the workflow profile (objnerf/conf/profile/NAME.yaml) whose runs to report
     results: str = MISSING
+    allow_mixed: bool = False  # pool runs of different commits or compute records (else the report refuses)
 
 
 @dataclass

@@ -13,7 +13,8 @@ Paths (under the results folder):
   ``sfm``; ``datasets/{scene}/poses_{poses}__masks_{masks}``: ``ideal``,
   ``noise-{iou}-s{seed}`` or ``segmenter``;
 - ``runs/{scene}/poses_{poses}__masks_{masks}/{split}/{object}_v{views}_d{depth}_x{extr}_s{seed}``,
-  with ``_robust`` appended for the mask-robust training mode (``train.robust_masks``).
+  with ``_robust`` appended for the mask-robust training mode (``train.robust_masks``), then
+  ``_paper`` or ``_ours``: the method (:data:`METHODS`).
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class ExperimentAxes:
     sigma_t_cm: list[float] = field(default_factory=lambda: [0.0])
     sigma_r_deg: list[float] = field(default_factory=lambda: [0.0])
     extrinsics: list[bool] = field(default_factory=lambda: [False])
-    robust: list[bool] = field(default_factory=lambda: [False])  # train.robust_masks
+    robust: list[bool] = field(default_factory=lambda: [False])  # train.robust_masks (ours: never with method=paper)
+    method: list[str] = field(default_factory=lambda: ["ours"])  # METHODS
 
 
 @dataclass
@@ -68,6 +70,13 @@ class Profile:
     eval: dict[str, Any] = field(default_factory=dict)
     experiments: dict[str, Any] = field(default_factory=dict)
     only: Optional[list[str]] = None  # run just these experiments (default: all of objnerf/conf/experiment)
+    methods: Optional[list[str]] = None  # every experiment runs these methods (profile=paper: [paper])
+
+
+# paper: the paper's method exactly (objnerf/conf/train/paper.yaml: its loss, nothing of ours);
+# ours: the project's default training, with what we add beyond the paper
+METHODS = ("paper", "ours")
+METHOD_TRAIN_CONFIG = {"paper": ["train=paper"], "ours": []}
 
 
 def profiles() -> list[str]:
@@ -104,6 +113,13 @@ def load_profile(name: str) -> tuple[Profile, dict[str, Experiment]]:
         raise ValueError(f"profile {name}: unknown experiments {sorted(unknown)}; known: {sorted(experiments)}")
     if profile.only is not None:
         experiments = {key: value for key, value in experiments.items() if key in profile.only}
+    for experiment in experiments.values():
+        if profile.methods is not None:
+            experiment.axes.method = list(profile.methods)
+        unknown = set(experiment.axes.method) - set(METHODS)
+        if unknown or not experiment.axes.method:
+            raise ValueError(f"profile {name}: experiment {experiment.name}: method must be among {', '.join(METHODS)}, "
+                             f"got {experiment.axes.method}")
     return profile, experiments
 
 
@@ -120,6 +136,7 @@ class Run:
     extrinsics: bool
     seed: int
     robust: bool
+    method: str  # METHODS
     axes: tuple  # (name, value) pairs of this run's position on its experiment's axes
 
     @property
@@ -130,7 +147,7 @@ class Run:
     def run_dir(self) -> str:
         return (f"runs/{self.scene}/poses_{self.poses}__masks_{self.masks}/{self.split}/"
                 f"{self.object}_v{self.n_views}_d{int(self.depth)}_x{int(self.extrinsics)}_s{self.seed}"
-                + ("_robust" if self.robust else ""))
+                + ("_robust" if self.robust else "") + f"_{self.method}")
 
 
 def _number(value: float) -> str:
@@ -139,7 +156,8 @@ def _number(value: float) -> str:
 
 def expand(experiment: Experiment) -> list[Run]:
     """Every training run of an experiment: the product of its axes, except that the pose
-    experiment varies translation and rotation noise separately (the paper's two panels)."""
+    experiment varies translation and rotation noise separately (the paper's two panels), and that
+    the mask-robust mode, ours, is never combined with the paper's method."""
     axes = experiment.axes
     if experiment.scene == "single":
         scenes = [(f"single-{obj}-r{_number(r)}", obj, {"radius": r}) for obj in experiment.objects for r in axes.radius]
@@ -166,11 +184,13 @@ def expand(experiment: Experiment) -> list[Run]:
             mask_settings.append((kind, kind, {}))
     runs = []
     for (scene, obj, scene_axes), (poses, pose_kind, pose_axes), (masks, mask_kind, mask_axes), n_views, depth, extr, seed, \
-            robust in itertools.product(scenes, pose_settings, mask_settings, axes.n_views, axes.depth, axes.extrinsics,
-                                        axes.seed, axes.robust):
+            robust, method in itertools.product(scenes, pose_settings, mask_settings, axes.n_views, axes.depth, axes.extrinsics,
+                                                axes.seed, axes.robust, axes.method):
+        if robust and method == "paper":
+            continue
         values = {"poses_kind": pose_kind, "masks_kind": mask_kind, **scene_axes, **pose_axes, **mask_axes}
         runs.append(Run(experiment.name, scene, poses, masks, experiment.eval_split, obj, n_views, depth, extr, seed,
-                        robust, tuple(sorted(values.items()))))
+                        robust, method, tuple(sorted(values.items()))))
     return list(dict.fromkeys(runs))
 
 
@@ -226,14 +246,16 @@ def masks_args(masks: str) -> list[str]:
     raise ValueError(f"unknown masks id {masks!r}")
 
 
-RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)(?P<robust>_robust)?")
+RUN_NAME = re.compile(r"(?P<object>\w+?)_v(?P<views>\d+)_d(?P<depth>[01])_x(?P<extr>[01])_s(?P<seed>\d+)(?P<robust>_robust)?"
+                      r"_(?P<method>paper|ours)")
 
 
 def train_args(split: str, run_name: str, profile: Profile, threads: int = 0) -> list[str]:
     match = RUN_NAME.fullmatch(run_name)
     if not match:
         raise ValueError(f"unknown run name {run_name!r}")
-    return [f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
+    return [*METHOD_TRAIN_CONFIG[match["method"]],
+            f"object={match['object']}", f"train.n_views={match['views']}", f"train.depth={bool(int(match['depth']))}",
             f"train.optimize_extrinsics={bool(int(match['extr']))}", f"seed={match['seed']}", f"eval.split={split}",
             f"train.robust_masks={match['robust'] is not None}",
             f"train.threads={threads}", *_overrides("train.", profile.train), *_overrides("eval.", profile.eval)]
@@ -252,7 +274,7 @@ def check_stage_configs(profile: Profile, experiments: dict[str, Experiment]) ->
     stages += [("poses", ["in_dir=x", "out_dir=y", *poses_args(p)]) for p in dict.fromkeys(r.poses for r in runs)]
     stages += [("masks", ["in_dir=x", "out_dir=y", *masks_args(m)]) for m in dict.fromkeys(r.masks for r in runs)]
     stages += [("train", ["data=x", "out_dir=y", *train_args(run.split, Path(run.run_dir).name, profile)])
-               for run in {r.split: r for r in runs}.values()]
+               for run in {(r.split, r.method): r for r in runs}.values()]
     for stage, args in stages:
         try:
             compose(stage, args)
@@ -317,16 +339,16 @@ def main(argv: list[str] | None = None) -> int:
     debug that one job by hand outside Snakemake, e.g.::
 
         python -m objnerf.train data=results/datasets/single-cup-r1.1/poses_ideal__masks_ideal \\
-            out_dir=OUT $(python -m objnerf.workflow job-args study test cup_v100_d1_x0_s0)
+            out_dir=OUT $(python -m objnerf.workflow job-args study test cup_v100_d1_x0_s0_paper)
 
-    RUN is a run folder's name (``OBJECT_vVIEWS_dDEPTH_xEXTRINSICS_sSEED[_robust]``).
+    RUN is a run folder's name (``OBJECT_vVIEWS_dDEPTH_xEXTRINSICS_sSEED[_robust]_METHOD``).
     """
     parser = argparse.ArgumentParser(prog="python -m objnerf.workflow", description="The study's jobs, for use by hand.")
     commands = parser.add_subparsers(dest="command", required=True)
     job = commands.add_parser("job-args", help="the overrides of one training job of a profile")
     job.add_argument("profile", help="a profile of objnerf/conf/profile, or a path to a profile YAML")
     job.add_argument("split", choices=["test", "train"], help="the split the run is scored on")
-    job.add_argument("run", help="a run folder's name, e.g. cup_v100_d1_x0_s0")
+    job.add_argument("run", help="a run folder's name, e.g. cup_v100_d1_x0_s0_paper")
     args = parser.parse_args(argv)
     try:
         profile, _ = load_profile(args.profile)

@@ -76,9 +76,10 @@ def crate_colour_after(scene: Path, *overrides: str) -> float:
 
 
 def test_dark_crate_keeps_its_colour(analytic_scene):
-    """The cause, early: under the paper's loss the colour MLP's sigmoid saturates to black
-    within 60 steps (below 1/255 everywhere); with the surface-colour term it does not."""
-    assert crate_colour_after(analytic_scene, "train=paper") < 1 / 255
+    """The cause, early: under the paper's loss as written (``||e_rgb||_2``) the colour MLP's
+    sigmoid saturates to black within 60 steps (below 1/255 everywhere); with the surface-colour
+    term it does not."""
+    assert crate_colour_after(analytic_scene, "train=paper", "train.rgb_loss=norm") < 1 / 255
     assert crate_colour_after(analytic_scene) > 0.05
 
 

@@ -62,7 +62,7 @@ def test_opacity_probe(cup_close: Path):
 @pytest.mark.slow
 def test_study_pace(cup_close: Path):
     """One tiny-profile training job, as the workflow would run it on this dataset."""
-    result = run_script("study_pace.py", cup_close, "tiny", "cup_v4_d1_x0_s0", "1", "1")
+    result = run_script("study_pace.py", cup_close, "tiny", "cup_v4_d1_x0_s0_paper", "1", "1")
     assert re.search(r"job 0: [\d.]+ s wall, [\d.]+ s training", result.stdout), result.stdout
     assert "1 jobs of 1 thread(s) side by side" in result.stdout
 

@@ -27,8 +27,8 @@ def rendered(colour, surface_colour, opacity, depth, final_transmittance) -> Ren
                         n_marched=0)
 
 
-WEIGHTS = OmegaConf.create({"depth_weight": 3.0, "depth_max_transmittance": 1e-4, "surface_colour_weight": 0.5,
-                            "positive_opacity_weight": 0.0})
+WEIGHTS = OmegaConf.create({"rgb_loss": "norm", "depth_weight": 3.0, "depth_max_transmittance": 1e-4,
+                            "surface_colour_weight": 0.5, "positive_opacity_weight": 0.0})
 
 
 def test_total_loss_by_hand():
@@ -55,6 +55,15 @@ def test_total_loss_by_hand():
     with_opacity = OmegaConf.merge(WEIGHTS, {"positive_opacity_weight": 0.2})
     assert float(losses.total_loss(out, positive, pixel, background, distance, with_opacity, batch_size=4)) == \
         pytest.approx(expected + 0.2 * math.log(2) / 4, abs=1e-5)
+    # Instant-NGP's colour term: per channel x^2 / 0.2 up to 0.1, |x| - 0.05 past it, over 5, summed:
+    # ray 0's errors (0.3, 0.4, 0): 0.25 + 0.35; ray 1's against its background (0, 0, 0.3): 0.25;
+    # ray 2's (0, 0, 0.4): 0.35
+    huber = OmegaConf.merge(paper, {"rgb_loss": "huber"})
+    by_hand = ((0.25 + 0.35) / 5 + 0.25 / 5 + 0.35 / 5 + 0.6) / 4
+    assert float(losses.total_loss(out, positive, pixel, background, distance, huber, batch_size=4)) == \
+        pytest.approx(by_hand, abs=1e-6)
+    with pytest.raises(ValueError, match="rgb_loss"):
+        losses.total_loss(out, positive, pixel, background, distance, OmegaConf.merge(paper, {"rgb_loss": "l1"}), batch_size=4)
 
 
 def test_positive_opacity_term_keeps_its_pull_on_an_empty_ray():

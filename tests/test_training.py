@@ -29,6 +29,7 @@ def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
     assert metrics["depth_mae_cm"] < 3.0, metrics  # sane; the cup's cavity needs far more steps than this
     assert metrics["steps"] == 150 and metrics["eval_split"] == "train" and metrics["n_eval_views"] == 8
     assert metrics["config"]["train.depth"] is True and metrics["object"] == "cup"
+    assert metrics["method"] == "ours"  # the default training has our terms
     from objnerf.train.field.nerf import fused_kernels_here
 
     fused = fused_kernels_here("auto")

@@ -4,7 +4,9 @@ SLURM profile's dry run."""
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -28,21 +30,54 @@ def snakemake(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
 def test_experiments_expand_from_conf_only():
     profile, experiments = study.load_profile("paper")
     runs = study.all_runs(experiments)
+    assert set(experiments) == {"baseline", "instance_noise", "pose_noise", "constrained"}  # the paper's; mask_robust is ours
+    assert {r.method for r in runs} == {"paper"} and all(r.run_dir.endswith("_paper") for r in runs)
     baseline = [r for r in runs if r.experiment == "baseline"]
     assert len(baseline) == 4 * 5 * 2 * 2  # objects x views x depth x radius (objnerf/conf/experiment/baseline.yaml)
     pose = [r for r in runs if r.experiment == "pose_noise"]
     assert len(pose) == 4 * (6 + 5) * 2 * 2 * 2  # translation and rotation swept separately, zero shared; x radius
     assert {r.scene.rsplit("-r", 1)[1] for r in runs if r.experiment in ("pose_noise", "instance_noise")} == {"0.6", "1.1"}
     assert len({r.run_dir for r in runs}) < len(runs), "instance-noise IoU 1.0 reuses the baseline's runs"
+    assert not any(r.robust for r in runs), "the mask-robust mode is ours, never the paper's method"
+
+    _, both = study.load_profile("study")
+    runs = study.all_runs(both)
+    for name in ("baseline", "instance_noise", "constrained"):  # Table II, Figs. 7 and 8 under both methods
+        assert {r.method for r in runs if r.experiment == name} == {"paper", "ours"}, name
     robust = [r for r in runs if r.experiment == "mask_robust"]
     assert len(robust) == 4 * 4 * 2 * 2 and sum(r.robust for r in robust) == 32  # objects x IoU x depth x mode
     assert {r.run_dir for r in robust if not r.robust and r.masks != "ideal"} <= {r.run_dir for r in runs if r.experiment == "instance_noise"}
-    assert all(r.run_dir.endswith("_robust") == r.robust for r in runs)
+    assert all(("_robust_" in r.run_dir) == r.robust and r.run_dir.endswith(f"_{r.method}") for r in runs)
     assert sum(r.robust for r in runs if r.experiment == "constrained") == 4 * 2 * 2 * 2  # Table II's rows again, mask-robust
+    assert not any(r.robust and r.method == "paper" for r in runs)
     _, smoke = study.load_profile("smoke")
     assert {r.experiment for r in study.all_runs(smoke)} == {"baseline", "instance_noise", "pose_noise", "constrained", "mask_robust"}
     with pytest.raises(ValueError, match="unknown"):
         study.load_profile("nope")
+
+
+def test_the_paper_profile_trains_the_papers_method_only():
+    """A dry run of profile=paper: every training job is method=paper, and each kind of job's
+    composed train config has zero weight on every term the paper lacks."""
+    from objnerf.cli import compose
+
+    result = snakemake("-n", "-p", "reproduce_all", "--config", "profile=paper")
+    assert result.returncode == 0, result.stderr[-3000:]
+    commands = [shlex.split(line.split("Shell command:", 1)[-1]) for line in (result.stdout + result.stderr).splitlines()
+                if " -m objnerf.train " in line]
+    profile, experiments = study.load_profile("paper")
+    assert len(commands) == len({run.run_dir for run in study.all_runs(experiments)})
+    kinds = set()
+    for words in commands:
+        args = words[words.index("objnerf.train") + 1:words.index("2>")]
+        assert "train=paper" in args and next(a for a in args if a.startswith("out_dir=")).endswith("_paper"), args
+        kinds.add(tuple(a for a in args if not a.startswith(("data=", "out_dir=", "object=", "seed=", "train.n_views="))))
+    assert 1 < len(kinds) < 20, len(kinds)
+    for args in kinds:
+        train = compose("train", ["data=x", "out_dir=y", "object=cup", *args]).train
+        assert train.surface_colour_weight == 0 and train.positive_opacity_weight == 0, args
+        assert train.robust_masks is False and train.positive_fraction is None, args
+        assert train.steps == 2000 and train.field.levels == 16 and train.field.log2_table_size == 19, args
 
 
 def test_a_tiny_dag_end_to_end(tmp_path: Path):
@@ -54,17 +89,27 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
     assert {row["experiment"] for row in rows} == {"baseline", "instance_noise", "pose_noise", "constrained", "mask_robust"}
     assert all(row["steps"] == "30" for row in rows)
     robust_row = next(row for row in rows if row["experiment"] == "mask_robust")
-    assert robust_row["robust"] == "True" and robust_row["run_dir"].endswith("_robust")
+    assert robust_row["robust"] == "True" and robust_row["run_dir"].endswith("_robust_ours")
+    assert {row["method"] for row in rows if row["experiment"] == "baseline"} == {"paper", "ours"}
+    assert all(row["run_dir"].endswith("_" + row["method"]) for row in rows)
+    assert {json.loads((results / row["run_dir"] / "metrics.json").read_text())["method"] for row in rows
+            if row["method"] == "paper"} == {"paper"}  # train=paper trained exactly the paper's method
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert {row["git_commit"].removesuffix("-dirty") for row in rows} == {head}
+    assert {row["compute_device"] for row in rows} == {"cpu"} and all(row["compute_cpu"] for row in rows)
     assert all(float(row["chamfer_cm"]) >= 0 for row in rows)  # every run has its mesh scored
     pose_row = next(row for row in rows if row["experiment"] == "pose_noise")
     assert pose_row["eval_split"] == "train" and float(pose_row["pose_trans_err_cm_init"]) > 0.5
     for name in ("table2.md", "table2.tex", "baseline.png", "instance_noise.png", "pose_noise.png", "mask_robust.png",
-                 "surface.md", "qualitative.png"):
+                 "surface.md", "qualitative.png", "findings.md"):
         assert (results / "report" / name).stat().st_size > 0, name
         if name.endswith(".png"):  # every figure also as a vector graphic
             assert (results / "report" / name).with_suffix(".svg").read_text().lstrip().startswith("<?xml"), name
     table = (results / "report" / "table2.md").read_text()
     assert "0.5 ± 0.3" in table and "Segmenter" in table  # the paper's values beside ours
+    assert "| paper |" in table and "| ours |" in table and f"at commit {head}" in table  # both methods, one commit
+    findings = (results / "report" / "findings.md").read_text()
+    assert findings.index("# Method: the paper's") < findings.index("# Method: ours") and f"at commit {head}" in findings
     # every job's time and memory (benchmark:), one file per job of every rule
     for stage, count in (("render", 2), ("poses", 1), ("masks", 1), ("train", len({row["run_dir"] for row in rows}))):
         timings = list((results / "benchmarks" / stage).rglob("*.tsv"))

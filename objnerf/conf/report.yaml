@@ -10,3 +10,4 @@ defaults:
 step: ???
 study: smoke
 results: results
+allow_mixed: false   # true: pool runs of different commits or compute records in one report

@@ -4,7 +4,9 @@ Every figure has two rows, depth MAE (cm) and IoU (%), against one axis, one col
 (depth on or off, the training mode, extrinsics optimisation) and one line style per second
 setting (camera radius, view count). A setting's line is the mean over the objects at each
 axis value, the band around it one standard deviation over the objects, and each object's own
-line is drawn thin and faint in the same colour. Each figure is written as PNG and SVG.
+line is drawn thin and faint in the same colour. Where a profile ran both methods (the paper's
+and ours), the figure has one column of panels for each, the paper's first. Depth MAE is the
+paper's measure, ``D = sum_i w_i t_i``. Each figure is written as PNG and SVG.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from objnerf.geometry import project
 
 STYLES = ["-", "--", ":", "-."]
 COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
-METRICS = [("depth_mae_cm", "depth MAE (cm)", 1.0), ("iou", "IoU (%)", 100.0)]
+METRICS = [("depth_mae_cm_unnormalised", "depth MAE, the paper's D (cm)", 1.0), ("iou", "IoU (%)", 100.0)]
+METHOD_LABELS = {"paper": "method: the paper's", "ours": "method: ours"}
 
 
 def pyplot():
@@ -49,7 +52,7 @@ def placeholder(path: Path, text: str) -> list[Path]:
 
 def label(column: str, value) -> str:
     names = {"depth": ("depth", {True: "depth on", False: "depth off"}),
-             "robust": ("mode", {True: "mask-robust (ours)", False: "paper's training"}),
+             "robust": ("mode", {True: "ours, mask-robust", False: "ours, masks as given"}),
              "extrinsics": ("extrinsics", {True: "extrinsics optimised", False: "extrinsics fixed"})}
     if column in names:
         return names[column][1].get(bool(value), str(value))
@@ -87,6 +90,8 @@ def curve_figure(frame: pd.DataFrame, x: str, xlabel: str, colour_by: str, style
     """Depth MAE and IoU against ``x`` (module docstring), one column per ``facet`` value."""
     if frame.empty:
         return placeholder(path, f"{title}: no runs of this experiment in this profile")
+    if facet != "method" and "method" in frame and frame.method.nunique() == 1:
+        title = f"{title}, {METHOD_LABELS.get(frame.method.iloc[0], frame.method.iloc[0])}"
     plt = pyplot()
     facets = [None] if facet is None else list(dict.fromkeys(frame[facet]))
     fig, axes = plt.subplots(2, len(facets), figsize=(4.6 * len(facets), 6.4), squeeze=False)
@@ -97,6 +102,8 @@ def curve_figure(frame: pd.DataFrame, x: str, xlabel: str, colour_by: str, style
             curves(ax, part, x, metric, scale, colour_by, style_by)
             ax.set_ylabel(ylabel)
             ax.set_xlabel(xlabel if facet is None else (facet_labels or {}).get(value, xlabel))
+            if facet == "method":
+                ax.set_title(METHOD_LABELS.get(value, str(value)), fontsize=9)
             ax.grid(alpha=0.3)
             if invert_x:
                 ax.invert_xaxis()
@@ -119,16 +126,26 @@ def with_bools(frame: pd.DataFrame) -> pd.DataFrame:
     return frame
 
 
+def by_method(rows: pd.DataFrame) -> dict:
+    """``curve_figure``'s facet arguments: a column of panels per method, the paper's first."""
+    if "method" not in rows or rows.method.nunique() < 2:
+        return {}
+    rows.sort_values("method", key=lambda m: m.map({"paper": 0, "ours": 1}), inplace=True, kind="stable")
+    return {"facet": "method"}
+
+
 def baseline_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
     rows = with_bools(frame[frame.experiment == "baseline"])
+    facet = by_method(rows)
     return curve_figure(rows, "n_views", "training views", "depth", "radius", path,
-                        "Ideal data by number of views (paper Fig. 7)")
+                        "Ideal data by number of views (paper Fig. 7)", **facet)
 
 
 def instance_noise_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
     rows = with_bools(frame[frame.experiment == "instance_noise"])
+    facet = by_method(rows)
     return curve_figure(rows, "target_iou", "training-mask IoU", "depth", "n_views", path,
-                        "Noisy instance masks (paper Fig. 8)", invert_x=True)
+                        "Noisy instance masks (paper Fig. 8)", invert_x=True, **facet)
 
 
 def pose_noise_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
@@ -146,7 +163,7 @@ def pose_noise_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
 def mask_robust_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
     rows = with_bools(frame[frame.experiment == "mask_robust"])
     return curve_figure(rows, "target_iou", "training-mask IoU", "robust", "depth", path,
-                        "Mask-robust training (ours) against the paper's on noisy masks", invert_x=True)
+                        "Mask-robust training (ours) against ours without it, on noisy masks", invert_x=True)
 
 
 # ---------------------------------------------------------------------------------- qualitative
@@ -215,9 +232,12 @@ def run_panels(results: Path, run_dir: str) -> tuple[str, list[np.ndarray]] | No
 
 def qualitative_figure(frame: pd.DataFrame, results: Path, path: Path) -> list[Path]:
     """Per object: its NeRF's colour render, silhouette over the truth and mesh from ideal masks
-    against the noisiest masks of the instance-noise experiment (same views, depth on)."""
+    against the noisiest masks of the instance-noise experiment (same views, depth on), trained
+    with the paper's method where the profile ran it."""
     rows = with_bools(frame[frame.experiment == "instance_noise"])
     rows = rows[rows.depth == True] if (rows.depth == True).any() else rows  # noqa: E712 (a column of bools)
+    if "method" in rows and (rows.method == "paper").any():
+        rows = rows[rows.method == "paper"]
     if rows.empty:
         return placeholder(path, "Qualitative: no instance-noise runs in this profile")
     rows = rows[rows.n_views == rows.n_views.max()]
@@ -233,13 +253,14 @@ def qualitative_figure(frame: pd.DataFrame, results: Path, path: Path) -> list[P
     fig, axes = plt.subplots(len(panels), 6, figsize=(12, 2.45 * len(panels) + 0.3), squeeze=False)  # room for titles
     for ax_row, (obj, ideal, noisy, shown) in zip(axes, panels):
         for half, (run, (_, images)) in enumerate(zip((ideal, noisy), shown)):
-            quality = f"IoU {100 * run.iou:.1f} %, MAE {run.depth_mae_cm:.2f} cm"
+            quality = f"IoU {100 * run.iou:.1f} %, MAE {run.depth_mae_cm_unnormalised:.2f} cm"
             for k, (image, what) in enumerate(zip(images, ("colour", "silhouette", "mesh"))):
                 ax = ax_row[3 * half + k]
                 ax.imshow(image)
                 ax.axis("off")
                 masks = "ideal masks" if run.target_iou >= 1 else f"masks IoU {run.target_iou:g}"
                 ax.set_title(f"{obj}, {masks}: {what}" if k == 0 else (quality if k == 1 else what), fontsize=7)
-    fig.suptitle("Ideal against noisy masks (silhouette: white both, red NeRF only, blue truth only)", fontsize=9)
+    method = f", method: {METHOD_LABELS.get(rows.method.iloc[0], '')[8:]}" if "method" in rows else ""
+    fig.suptitle(f"Ideal against noisy masks{method} (silhouette: white both, red NeRF only, blue truth only)", fontsize=9)
     fig.tight_layout()
     return save(fig, path)

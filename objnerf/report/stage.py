@@ -1,15 +1,20 @@
-"""``python -m objnerf.report step=aggregate|figures study=PROFILE results=DIR``
+"""``python -m objnerf.report step=aggregate|figures study=PROFILE results=DIR [allow_mixed=true]``
 (and ``step=user results=results/user/NAME``, a user's scene: :mod:`objnerf.report.user`).
 
 - ``aggregate``: ``results/metrics.csv``, one row per (experiment, training run): every axis of
-  the run as a column and every metric of its ``metrics.json``;
+  the run as a column (``method`` among them), every metric of its ``metrics.json``, its
+  ``git_commit`` and its ``compute`` record (``compute_device``, ``compute_kernels``, ...);
 - ``figures``: ``results/report/``: ``table2.md`` and ``table2.tex`` (the paper's Table II with
   its values beside ours), ``baseline.png``, ``instance_noise.png``, ``pose_noise.png`` (the
   paper's Figs. 7 to 9: mean over objects, error bars one standard deviation),
-  ``mask_robust.png`` (ours: the mask-robust mode against the paper's training over mask noise),
+  ``mask_robust.png`` (ours: the mask-robust mode against our training without it over mask noise),
   ``surface.md`` (ours: the surface metrics of every experiment beside its image metrics) and
   ``qualitative.png`` (silhouettes against the truth at rising mask noise, the paper's Fig. 1) and
   ``findings.md`` (each of the paper's findings measured: :mod:`objnerf.report.findings`).
+  The headline depth error beside the paper's is the paper's own, ``D = sum_i w_i t_i``
+  (``depth_mae_cm_unnormalised``); ours normalised by the opacity (D/O, ``depth_mae_cm``) stands
+  beside it. The figures step refuses runs of different commits or compute records unless
+  ``allow_mixed=true``, and names the commit and compute it was made from.
 """
 
 from __future__ import annotations
@@ -45,6 +50,11 @@ METRICS = ["depth_mae_cm", "iou", "psnr", "n_eval_views", "train_seconds", "step
            "accuracy_cm", "completeness_cm", "chamfer_cm", "fscore_5mm", "fscore_1cm"]
 
 
+COMPUTE_KEYS = ("device", "kernels", "mlp_dtype", "threads", "torch", "cpu")  # metrics.json's "compute"
+PROVENANCE = ["git_commit", *(f"compute_{key}" for key in COMPUTE_KEYS)]
+HEADLINE_DEPTH = "depth_mae_cm_unnormalised"  # the paper's D = sum_i w_i t_i
+
+
 def aggregate(profile: str, results: Path) -> pd.DataFrame:
     _, experiments = study.load_profile(profile)
     rows = []
@@ -53,11 +63,32 @@ def aggregate(profile: str, results: Path) -> pd.DataFrame:
         if not metrics_file.exists():
             raise ObjnerfError(metrics_file, "missing: the run has not finished")
         metrics = io.read_json(metrics_file)
+        if metrics.get("method", run.method) != run.method:
+            raise ObjnerfError(metrics_file, f"trained method={metrics['method']}, but its folder says {run.method}")
         rows.append({"experiment": run.experiment, "object": run.object, "scene": run.scene, "poses": run.poses,
                      "masks": run.masks, "eval_split": run.split, "n_views": run.n_views, "depth": run.depth,
-                     "extrinsics": run.extrinsics, "seed": run.seed, "robust": run.robust, **dict(run.axes),
-                     **{key: metrics.get(key) for key in METRICS}, "run_dir": run.run_dir})
+                     "extrinsics": run.extrinsics, "seed": run.seed, "robust": run.robust, "method": run.method,
+                     **dict(run.axes), **{key: metrics.get(key) for key in METRICS}, "git_commit": metrics.get("git_commit"),
+                     **{f"compute_{key}": (metrics.get("compute") or {}).get(key) for key in COMPUTE_KEYS},
+                     "run_dir": run.run_dir})
     return pd.DataFrame(rows)
+
+
+def provenance(frame: pd.DataFrame, allow_mixed: bool) -> str:
+    """One line naming the commit and compute record the runs came from; runs of several of
+    either are refused (an ObjnerfError) unless ``allow_mixed``, and then all are named."""
+    missing = [c for c in PROVENANCE if c not in frame]
+    if missing:
+        raise ObjnerfError("metrics.csv", f"has no {', '.join(missing)} column: aggregate it again with this version")
+    commits = sorted(frame.git_commit.fillna("unknown").astype(str).unique())
+    computes = sorted({", ".join(str(row[c]) for c in PROVENANCE[1:]) for _, row in frame.iterrows()})
+    if (len(commits) > 1 or len(computes) > 1) and not allow_mixed:
+        raise ObjnerfError("metrics.csv", f"its runs come from {len(commits)} commits ({', '.join(commits)}) and "
+                           f"{len(computes)} compute records ({'; '.join(computes)}); rerun them at one, or pool them "
+                           "with allow_mixed=true")
+    mixed = " (pooled with allow_mixed=true)" if len(commits) > 1 or len(computes) > 1 else ""
+    return (f"Made from {len(frame)} runs at commit {', '.join(commits)}, computed on "
+            f"{'; '.join(computes)} (device, kernels, MLP dtype, threads, torch, CPU){mixed}.")
 
 
 def mean_std(values: pd.Series) -> str:
@@ -69,24 +100,34 @@ def mean_std(values: pd.Series) -> str:
 
 
 def table2(frame: pd.DataFrame) -> tuple[str, str]:
+    """The paper's Table II beside ours: for each cell the paper's values, then one row per method
+    (and ours with the mask-robust mode, where the profile ran it). Depth MAE is the paper's
+    ``D = sum_i w_i t_i`` on correctly categorised pixels; D/O, ours normalised by the opacity,
+    beside it."""
     rows = frame[frame.experiment == "constrained"]
-    header = "| Masks | Depth | Poses | Depth MAE (cm), ours | IoU (%), ours | Depth MAE (cm), paper | IoU (%), paper | objects |"
-    md = [header, "|---|---|---|---|---|---|---|---|"]
-    tex = [r"\begin{tabular}{lllrrrr}", r"\toprule",
-           r"Masks & Depth & Poses & MAE ours & IoU ours & MAE paper & IoU paper \\", r"\midrule"]
-    robust = rows.robust.astype(bool) if "robust" in rows else pd.Series(False, index=rows.index)
+    header = ("| Masks | Depth | Poses | Method | Depth MAE D (cm) | IoU (%) | Depth MAE D/O (cm) | "
+              "Depth MAE (cm), paper | IoU (%), paper | objects |")
+    md = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    tex = [r"\begin{tabular}{llllrrrrr}", r"\toprule",
+           r"Masks & Depth & Poses & Method & MAE $\hat D$ & IoU & MAE $D/O$ & MAE paper & IoU paper \\", r"\midrule"]
+    robust = rows.robust.astype(str).str.lower() == "true" if "robust" in rows else pd.Series(False, index=rows.index)
+    method = rows.method if "method" in rows else pd.Series("ours", index=rows.index)
     for (masks, depth, poses), paper in PAPER_TABLE2.items():
-        for mode in (False, True):
-            group = rows[(rows.masks_kind == masks) & (rows.depth == depth) & (rows.poses_kind == poses) & (robust == mode)]
-            if mode and group.empty:
-                continue  # ours beyond the paper: a row only where the profile ran it
-            mae, iou = mean_std(group.depth_mae_cm), mean_std(group.iou * 100)
-            paper_mae, paper_iou = (f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}") if not mode else ("", "")
-            name = NAMES[masks] + (", ours: mask-robust" if mode else "")
-            md.append(f"| {name} | {depth} | {NAMES[poses]} | {mae} | {iou} | {paper_mae} | {paper_iou} | {len(group)} |")
-            tex.append(f"{name} & {depth} & {NAMES[poses]} & {mae} & {iou} & {paper_mae} & {paper_iou} \\\\".replace("±", r"$\pm$"))
+        cell = (rows.masks_kind == masks) & (rows.depth.astype(str).str.lower() == str(depth).lower()) & (rows.poses_kind == poses)
+        paper_mae, paper_iou = f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}"
+        for name, mode in (("paper", False), ("ours", False), ("ours, mask-robust", True)):
+            group = rows[cell & (method == name.split(",")[0]) & (robust == mode)]
+            if group.empty and (mode or name not in set(method)):
+                continue  # a row only for what the profile ran
+            mae, iou, normalised = mean_std(group[HEADLINE_DEPTH]), mean_std(group.iou * 100), mean_std(group.depth_mae_cm)
+            md.append(f"| {NAMES[masks]} | {depth} | {NAMES[poses]} | {name} | {mae} | {iou} | {normalised} | "
+                      f"{paper_mae} | {paper_iou} | {len(group)} |")
+            tex.append(f"{NAMES[masks]} & {depth} & {NAMES[poses]} & {name} & {mae} & {iou} & {normalised} & {paper_mae} & "
+                       f"{paper_iou} \\\\".replace("±", r"$\pm$"))
     tex += [r"\bottomrule", r"\end{tabular}"]
     note = ("\nOurs: mean ± standard deviation over the objects of each configuration (n/a: not in this profile). "
+            "Method paper: the paper's loss and schedule, nothing of ours; ours: our default training. "
+            "Depth MAE D is the paper's measure (D = sum_i w_i t_i); D/O is ours, normalised by the opacity. "
             "Paper: Abou-Chakra et al. 2022, Table II.\n")
     return "\n".join(md) + "\n" + note, "\n".join(tex) + "\n"
 
@@ -106,10 +147,10 @@ def surface_table(frame: pd.DataFrame) -> str:
              "reconstruction), chamfer (their mean), F-score at 5 mm and 1 cm.", ""]
     for experiment, axes in EXPERIMENT_AXES.items():
         rows = frame[frame.experiment == experiment]
-        axes = [a for a in axes if a in rows]
+        axes = [a for a in ["method", *axes] if a in rows]
         if rows.empty or not axes:
             continue
-        columns = ["depth_mae_cm", "iou", *SURFACE]
+        columns = [HEADLINE_DEPTH, "depth_mae_cm", "iou", *SURFACE]
         present = [c for c in columns if c in rows]
         table = rows.groupby(axes, dropna=False)[present].mean().reset_index()
         lines += [f"## {experiment}", "", "| " + " | ".join(axes + present) + " |", "|" + "---|" * (len(axes) + len(present))]
@@ -120,12 +161,13 @@ def surface_table(frame: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(profile: str, results: Path) -> None:
+def write_report(profile: str, results: Path, allow_mixed: bool = False) -> None:
     frame = pd.read_csv(results / "metrics.csv")
+    made_from = provenance(frame, allow_mixed)
     report = results / "report"
     with io.StagedDir(report, marker="table2.md") as staging:
         md, tex = table2(frame)
-        (staging.path / "table2.md").write_text(md)
+        (staging.path / "table2.md").write_text(md + "\n" + made_from + "\n")
         (staging.path / "table2.tex").write_text(tex)
         figures.baseline_figure(frame, staging.path / "baseline.png")
         figures.instance_noise_figure(frame, staging.path / "instance_noise.png")
@@ -133,7 +175,7 @@ def write_report(profile: str, results: Path) -> None:
         figures.mask_robust_figure(frame, staging.path / "mask_robust.png")
         (staging.path / "surface.md").write_text(surface_table(frame))
         figures.qualitative_figure(frame, results, staging.path / "qualitative.png")
-        (staging.path / "findings.md").write_text(findings(frame))
+        (staging.path / "findings.md").write_text(findings(frame) + "\n" + made_from + "\n")
 
 
 @stage_main("report")
@@ -146,7 +188,7 @@ def main(cfg: DictConfig) -> None:
         partial.replace(results / "metrics.csv")
         print(f"wrote {results / 'metrics.csv'}: {len(frame)} rows")
     elif cfg.step == "figures":
-        write_report(cfg.study, results)
+        write_report(cfg.study, results, cfg.allow_mixed)
         print(f"wrote {results / 'report'}")
     elif cfg.step == "user":
         from objnerf.report.user import user_report

@@ -72,7 +72,10 @@ def user_report(folder: Path) -> Path:
                  f"({ingest['held_out']}); world units: {units}.",
                  "Metrics are on the held-out frames, against the masks and depth the capture came with "
                  "(they are the only truth here): IoU in %, depth MAE in cm"
-                 + ("" if ingest["depth"] else " (none: the capture has no depth)") + ".", "",
+                 + ("" if ingest["depth"] else " (none: the capture has no depth)") + ".",
+                 "Trained with " + ("the paper's method (`train=paper`: no term of ours)." if metrics.get("method") == "paper"
+                                    else "our default training (method `ours`; `--config train_overrides=train=paper` "
+                                         "trains the paper's method instead)."), "",
                  shown.to_markdown(index=False), "", "![held-out frames](panel.png)", ""]
         (staging.path / "index.md").write_text("\n".join(lines))
     return folder / "report"

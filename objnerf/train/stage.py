@@ -49,6 +49,18 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def method_of(train: DictConfig) -> str:
+    """``paper`` where every term and mode of ours is off (``train=paper``), else ``ours``.
+
+    >>> method_of(OmegaConf.create({"surface_colour_weight": 0.0, "positive_opacity_weight": 0.0,
+    ...                             "robust_masks": False, "positive_fraction": None}))
+    'paper'
+    """
+    papers = (train.surface_colour_weight == 0 and train.positive_opacity_weight == 0 and not train.robust_masks
+              and train.positive_fraction is None)
+    return "paper" if papers else "ours"
+
+
 def check_config(cfg: DictConfig) -> None:
     t = cfg.train
     for key in ("steps", "rays_per_step", "max_rays_per_step", "samples_per_diagonal", "occupancy_resolution", "checkpoint_every",
@@ -69,6 +81,8 @@ def check_config(cfg: DictConfig) -> None:
             raise ConfigError(f"train.{key}", f"must be null (off: that phase at samples_per_diagonal) or at least 1, got {t[key]}")
     if t.positive_fraction is not None and not 0 < t.positive_fraction < 1:
         raise ConfigError("train.positive_fraction", f"must be null (a uniform draw) or in (0, 1), got {t.positive_fraction}")
+    if t.rgb_loss not in ("norm", "huber"):
+        raise ConfigError("train.rgb_loss", f"must be norm (the paper's equation) or huber (Instant-NGP's), got {t.rgb_loss!r}")
     robust = t.robust
     if robust.method not in ("agreement", "trimmed"):
         raise ConfigError("train.robust.method", f"must be agreement or trimmed, got {robust.method!r}")
@@ -153,7 +167,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
             "mean_samples_per_step": trainer.samples_seen / max(trainer.step_index, 1),
             "mean_rays_per_step": trainer.rays_seen / max(trainer.step_index, 1),
             "device": str(device), "compute": trainer.compute, "git_commit": provenance.git_commit(),
-            "ray_counts": setup.pool.counts, "config": flatten(plain(cfg)),
+            "method": method_of(cfg.train), "ray_counts": setup.pool.counts, "config": flatten(plain(cfg)),
         }
         io.write_json(staging.path / "metrics.json", metrics)
         (staging.path / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

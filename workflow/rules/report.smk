@@ -45,7 +45,9 @@ rule report:
         python=PYTHON,
         study=config["profile"],
         results=RESULTS,
+        allow_mixed=config["allow_mixed"],
     conda:
         "../envs/objnerf.yaml"
     shell:
-        "{params.python:q} -m objnerf.report step=figures study={params.study} results={params.results:q} 2> {log:q}"
+        "{params.python:q} -m objnerf.report step=figures study={params.study} results={params.results:q} "
+        "allow_mixed={params.allow_mixed} 2> {log:q}"

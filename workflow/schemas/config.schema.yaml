@@ -14,6 +14,10 @@ properties:
     type: string
     description: the results folder
     default: results
+  allow_mixed:
+    type: boolean
+    description: let the report pool runs of different commits or compute records (else it refuses)
+    default: false
   # a user's own capture (target user_scene; docs/ingest.md)
   scene:
     type: string

@@ -11,3 +11,4 @@ axes:
   depth: [true, false]
   radius: [0.6, 1.1]
   seed: [0]
+  method: [paper, ours]   # the paper's method and ours, side by side (objnerf/workflow.py, METHODS)

@@ -15,3 +15,4 @@ axes:
   depth: [true, false]
   seed: [0]
   robust: [false, true]   # ours: Table II's rows again with the mask-robust training mode
+  method: [paper, ours]   # the paper's method and ours, side by side (objnerf/workflow.py, METHODS)

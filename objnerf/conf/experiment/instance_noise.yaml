@@ -12,3 +12,4 @@ axes:
   depth: [true, false]
   radius: [0.6, 1.1]    # the paper repeats the baseline with mask and pose noise at both distances
   seed: [0]
+  method: [paper, ours]   # the paper's method and ours, side by side (objnerf/workflow.py, METHODS)

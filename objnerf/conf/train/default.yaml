@@ -22,6 +22,9 @@ robust:
   solid_opacity: 0.3     # agreement: a negative ray rendered above this opacity is ignored (measured: docs/train.md)
   inlier_quantile: 0.9   # trimmed: the share of each batch's rays kept, those with the smallest loss
 depth: true
+# the colour term: norm, the paper's ||e_rgb||_2 per ray as written; huber, Instant-NGP's loss
+# (configs/nerf/base.json), a Huber loss of delta 0.1 per colour channel, over 5 (docs/train.md)
+rgb_loss: norm
 depth_weight: 3.0        # the paper's w_depth
 depth_max_transmittance: 1.0e-4   # the paper: the depth term sees rays with T_N below this
 surface_colour_weight: 0.3    # ours: keeps dark objects from a black fog (docs/train.md); 0 = the paper's loss (train=paper)

@@ -5,6 +5,7 @@ Each function takes explicit per-ray tensors of one batch of ``R`` rays and retu
 sums as means over the rays drawn.
 
 - :func:`photometric_error`: ``||e_rgb(r)||_2`` per ray (the paper's eq. for ``L_rgb``);
+- :func:`huber_colour_error`: Instant-NGP's colour loss, which the paper's code extended;
 - :func:`depth_supervised`: which rays the depth term sees (``R_p``, depth known, ``T_N < 1e-4``);
 - :func:`depth_error`: ``|D_hat(r) - d_gt(r)|`` on those rays (``L_depth``);
 - :func:`surface_colour_error` (ours): the colour where the ray ends against the pixel colour,
@@ -33,6 +34,33 @@ def photometric_error(colour: torch.Tensor, target: torch.Tensor) -> torch.Tenso
     [0.5]
     """
     return torch.sqrt(((colour - target) ** 2).sum(-1) + 1e-10)
+
+
+HUBER_DELTA = 0.1  # Instant-NGP's huber_loss(target, prediction, 0.1f) / 5.0f (nerf_device.cuh)
+
+
+def huber_colour_error(colour: torch.Tensor, target: torch.Tensor, delta: float = HUBER_DELTA) -> torch.Tensor:
+    """Instant-NGP's colour loss (``configs/nerf/base.json``: ``"loss": "Huber"``), per ray
+    (R x 3 -> R): for each channel's error ``x``, ``x^2 / (2 delta)`` where ``|x| <= delta``, else
+    ``|x| - delta / 2``, divided by 5 and summed over the channels. Near a fit it is a squared
+    error; far from one, each channel's pull is capped.
+
+    >>> round(float(huber_colour_error(torch.tensor([[0.05, 0.5, 0.0]]), torch.zeros(1, 3))), 6)  # (0.0125 + 0.45) / 5
+    0.0925
+    """
+    error = (colour - target).abs()
+    per_channel = torch.where(error <= delta, 0.5 / delta * error**2, error - 0.5 * delta)
+    return per_channel.sum(-1) / 5.0
+
+
+def colour_error(colour: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """The colour term a ray pays, by ``train.rgb_loss``: ``norm`` (:func:`photometric_error`)
+    or ``huber`` (:func:`huber_colour_error`)."""
+    if kind == "norm":
+        return photometric_error(colour, target)
+    if kind == "huber":
+        return huber_colour_error(colour, target)
+    raise ValueError(f"unknown rgb_loss {kind!r}; allowed: norm, huber")
 
 
 def depth_supervised(positive: torch.Tensor, true_depth_z: torch.Tensor, final_transmittance: torch.Tensor,
@@ -124,7 +152,7 @@ def total_loss(out: RenderedRays, positive: torch.Tensor, pixel_colour: torch.Te
     else None.
     """
     target = torch.where(positive[:, None], pixel_colour, background)
-    per_ray = photometric_error(out.colour, target)
+    per_ray = colour_error(out.colour, target, weights.rgb_loss)
     if weights.surface_colour_weight > 0:
         per_ray = per_ray + weights.surface_colour_weight * surface_colour_error(out.surface_colour, pixel_colour, positive)
     if weights.positive_opacity_weight > 0:
