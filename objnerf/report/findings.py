@@ -33,7 +33,7 @@ def booleans(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 DEPTH = "depth_mae_cm_unnormalised"  # the paper's depth error, D = sum_i w_i t_i
-METHOD_TITLES = {"paper": "Method: the paper's (its loss and schedule, nothing of ours)",
+METHOD_TITLES = {"paper": "Method: the paper's (its loss, nothing of ours; Instant-NGP's training where the paper is silent)",
                  "ours": "Method: ours (our default training)"}
 
 

@@ -115,9 +115,9 @@ def table2(frame: pd.DataFrame) -> tuple[str, str]:
     for (masks, depth, poses), paper in PAPER_TABLE2.items():
         cell = (rows.masks_kind == masks) & (rows.depth.astype(str).str.lower() == str(depth).lower()) & (rows.poses_kind == poses)
         paper_mae, paper_iou = f"{paper[0]} ± {paper[1]}", f"{paper[2]} ± {paper[3]}"
-        for name, mode in (("paper", False), ("ours", False), ("ours, mask-robust", True)):
-            group = rows[cell & (method == name.split(",")[0]) & (robust == mode)]
-            if group.empty and (mode or name not in set(method)):
+        for name, which, mode in (("paper", "paper", False), ("ours", "ours", False), ("ours, mask-robust", "ours", True)):
+            group = rows[cell & (method == which) & (robust == mode)]
+            if group.empty and (mode or which not in set(method)):
                 continue  # a row only for what the profile ran
             mae, iou, normalised = mean_std(group[HEADLINE_DEPTH]), mean_std(group.iou * 100), mean_std(group.depth_mae_cm)
             md.append(f"| {NAMES[masks]} | {depth} | {NAMES[poses]} | {name} | {mae} | {iou} | {normalised} | "
@@ -126,7 +126,8 @@ def table2(frame: pd.DataFrame) -> tuple[str, str]:
                        f"{paper_iou} \\\\".replace("±", r"$\pm$"))
     tex += [r"\bottomrule", r"\end{tabular}"]
     note = ("\nOurs: mean ± standard deviation over the objects of each configuration (n/a: not in this profile). "
-            "Method paper: the paper's loss and schedule, nothing of ours; ours: our default training. "
+            "Method paper: the paper's loss, nothing of ours, and Instant-NGP's training where the paper is silent; "
+            "ours: our default training. "
             "Depth MAE D is the paper's measure (D = sum_i w_i t_i); D/O is ours, normalised by the opacity. "
             "Paper: Abou-Chakra et al. 2022, Table II.\n")
     return "\n".join(md) + "\n" + note, "\n".join(tex) + "\n"
