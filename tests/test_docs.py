@@ -40,7 +40,7 @@ def hits(pattern: re.Pattern, paths: list[str]) -> list[str]:
 
 
 def test_no_temporary_or_machine_local_paths():
-    paths = [p for p in tracked(*USER_FILES, *SOURCES) if not p.endswith((".png", ".svg"))]
+    paths = [p for p in tracked(*USER_FILES, *SOURCES, "docs/*") if not p.endswith((".png", ".svg"))]
     assert len(paths) > 50, "the file list is wrong"
     assert not hits(LOCAL_PATH, paths), "say what the command is, not where it ran:\n" + "\n".join(hits(LOCAL_PATH, paths))
 
