@@ -1,77 +1,27 @@
-// This machine's float32 FMA peak, the ceiling of the fused float32 MLP
-// (objnerf/kernels/csrc/mlp_f32.cpp; docs/performance.md), in the
-// widest vectors the compiler targets: 512-bit with AVX-512F, else 256-bit (AVX2 and FMA):
+// This machine's float32 FMA peak and copy bandwidth, the ceilings of docs/performance.md, as a
+// program of its own (the bench measures the same probe, objnerf/kernels/csrc/probes.h, in its run):
 //
-//   g++ -O2 -march=native -fopenmp benchmarks/fma_peak.cpp -o build/fma_peak && build/fma_peak
+//   g++ -O3 -march=native -fopenmp benchmarks/fma_peak.cpp -o build/fma_peak && build/fma_peak
 //
-// Each thread runs 16 independent chains of vector FMAs (enough to cover an FMA's latency on
-// two ports), first one thread alone, then every thread at once; prints vector FMAs a second
-// and float32 multiply-adds a second (lanes times vector FMAs).
-// Known to undercount on AVX2: 16 accumulators and 2 constants are more than its 16 ymm registers,
-// so the compiler spills and the loop times stores (docs/performance.md).
-#include <immintrin.h>
+// Twelve independent FMA chains per thread, in registers (no spills: read the loop with -S), timed
+// by each thread's CPU time, so that other jobs on the cores do not count against the peak.
+// Prints vector FMAs a second, float32 multiply-adds a second (lanes times vector FMAs), the clock
+// they imply at two vector FMAs a cycle, and the copy bandwidth of a 256 MB buffer.
 #include <omp.h>
 
-#include <chrono>
 #include <cstdio>
 
-namespace {
-
-#ifdef __AVX512F__
-using Vector = __m512;
-constexpr int LANES = 16;
-Vector broadcast(float x) { return _mm512_set1_ps(x); }
-Vector fmadd(Vector a, Vector b, Vector c) { return _mm512_fmadd_ps(a, b, c); }
-float lane_sum(Vector v) { return _mm512_reduce_add_ps(v); }
-#else
-using Vector = __m256;
-constexpr int LANES = 8;
-Vector broadcast(float x) { return _mm256_set1_ps(x); }
-Vector fmadd(Vector a, Vector b, Vector c) { return _mm256_fmadd_ps(a, b, c); }
-float lane_sum(Vector v) {
-  alignas(32) float lanes[8];
-  _mm256_store_ps(lanes, v);
-  float total = 0.0f;
-  for (float x : lanes) total += x;
-  return total;
-}
-#endif
-
-constexpr long ITERATIONS = 20000000;  // of 16 FMAs: 3.2e8 a thread, a fraction of a second
-
-// vector FMAs a second on this thread; `sink` keeps the chains from being optimised away
-double fmas_per_second(float* sink) {
-  Vector chain[16];
-  for (int i = 0; i < 16; ++i) chain[i] = broadcast(0.001f * i);
-  const Vector a = broadcast(0.9999f), b = broadcast(0.0001f);
-  const auto start = std::chrono::steady_clock::now();
-  for (long it = 0; it < ITERATIONS; ++it) {
-#pragma GCC unroll 16
-    for (int i = 0; i < 16; ++i) chain[i] = fmadd(a, chain[i], b);
-    __asm__ volatile("" : "+v"(chain[0]));
-  }
-  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  float total = 0.0f;
-  for (int i = 0; i < 16; ++i) total += lane_sum(chain[i]);
-  *sink = total;
-  return 16.0 * ITERATIONS / seconds;
-}
-
-}  // namespace
+#include "../objnerf/kernels/csrc/probes.h"
 
 int main() {
-  float sink = 0.0f;
-  const double one = fmas_per_second(&sink);
-  std::printf("%d-bit vectors; one thread: %.3f G vector FMA/s (%.1f G multiply-adds/s)\n", 32 * LANES, one / 1e9,
-              LANES * one / 1e9);
   const int threads = omp_get_max_threads();
-  double total = 0.0;
-#pragma omp parallel reduction(+ : total)
-  {
-    float mine = 0.0f;
-    total += fmas_per_second(&mine);
-  }
-  std::printf("%d threads at once: %.3f G vector FMA/s in all (%.1f G multiply-adds/s; checksum %.1f)\n", threads,
-              total / 1e9, LANES * total / 1e9, sink);
+  const std::vector<double> peak = probes::fma_peak(threads, 200000000L);
+  const double lanes = peak[0], one = peak[1], all = peak[2];
+  std::printf("%d-bit vectors; one thread: %.3f G vector FMA/s (%.1f G multiply-adds/s; %.2f GHz at 2 FMAs a cycle)\n",
+              static_cast<int>(32 * lanes), one / 1e9, lanes * one / 1e9, one / 2e9);
+  std::printf("%d threads at once: %.3f G vector FMA/s in all (%.1f G multiply-adds/s)\n", threads, all / 1e9,
+              lanes * all / 1e9);
+  std::printf("copy bandwidth, %d threads, 256 MB: %.1f GB/s\n", threads,
+              probes::copy_bandwidth(256L << 20, threads, 5) / 1e9);
   return 0;
 }

@@ -1,10 +1,12 @@
-"""How ``eval.mesh.level_opacity`` and ``eval.mesh.resolution`` were chosen (README, "Meshes").
+"""How the mesh settings were chosen (``eval.mesh``; docs/evaluation.md, "Meshes and surface metrics").
 
 ``python benchmarks/mesh_level_sweep.py OBJECT DATASET OUT.json [RESOLUTIONS [train overrides ...]]``:
 trains OBJECT on DATASET with the default config (the paper's 2000 steps of 4096 rays; overrides
 change it), then extracts its surface at every level below and every resolution (default
-128,256,384) and scores each against the true mesh, as every run's evaluation does. Prints one
-JSON line per setting and writes them all to OUT.json.
+128,256,384), raw (the level set) and outer (the inside filled, at the default closing level and skirt),
+each with every face and decimated to the default ``max_faces``, and scores each against the
+true mesh, as every run's evaluation does. Prints one JSON line per setting and writes them all
+to OUT.json.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from objnerf.cli import compose
 from objnerf.evaluation.extract import density_level, extract_mesh
 from objnerf.evaluation.run import FSCORE_THRESHOLDS_M, seen_by_training_views
 from objnerf.evaluation.surface import surface_metrics
-from objnerf.mesh import read_ply
+from objnerf.mesh import read_mesh
 from objnerf.train.engine.trainer import Trainer, prepare
 
 RESOLUTIONS = (128, 256, 384)
@@ -33,19 +35,23 @@ def main(obj: str, data: str, out: str, resolutions: tuple[int, ...] = RESOLUTIO
     trainer = Trainer(cfg, setup, torch.device("cpu"))
     for _ in range(cfg.train.steps):
         trainer.train_step()
-    truth = read_ply(setup.target.mesh_path)
+    truth = read_mesh(setup.target.mesh_path)
     settings = cfg.eval.mesh
     seen = seen_by_training_views(setup, settings.visibility_tolerance_m)
     rows = []
+    closing = density_level(settings.closing_opacity, setup.step)
     for resolution in resolutions:
         for level in LEVELS:
-            start = time.perf_counter()
-            mesh = extract_mesh(trainer.field, trainer.grid, resolution, density_level(level, setup.step))
-            row = {"object": obj, "resolution": resolution, "level_opacity": level, "faces": len(mesh.faces),
-                   "extract_s": time.perf_counter() - start,
-                   **surface_metrics(mesh, truth, seen, settings.samples, cfg.seed, FSCORE_THRESHOLDS_M)}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            for outer in (False, True):
+                for max_faces in (None, settings.max_faces):
+                    start = time.perf_counter()
+                    mesh = extract_mesh(trainer.field, trainer.grid, resolution, density_level(level, setup.step),
+                                        closing if outer else None, max_faces, settings.skirt_steps * setup.step)
+                    row = {"object": obj, "resolution": resolution, "level_opacity": level, "outer_only": outer,
+                           "max_faces": max_faces, "faces": len(mesh.faces), "extract_s": time.perf_counter() - start,
+                           **surface_metrics(mesh, truth, seen, settings.samples, cfg.seed, FSCORE_THRESHOLDS_M)}
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
     Path(out).write_text(json.dumps(rows, indent=1))
 
 

@@ -22,6 +22,13 @@ views at ``ttq_width`` x ``ttq_height``, 10 test views), then:
 4. **Encoding** (``encoding_points_per_s``): the hash encoding's forward and backward on 262144
    random points, median of 5 repeats.
 
+5. **Ceilings** (``ceilings``), measured at the start and again at the end: the float32
+   vector-FMA peak (``csrc/probes.h``: 12 chains in registers, thread CPU time, one thread and
+   every thread at once, the clock it implies at two vector FMAs a cycle) and the copy bandwidth
+   of a 256 MB buffer. **The MLPs** (``mlp``): the field's two float32 MLPs forward and backward at
+   the steady state's samples a step, in multiply-adds a second and as a share of the peak
+   measured in the same run.
+
 ``quick=true`` (a smoke check): a 160 x 120 cup with 20 views, a 40-step schedule, 3 steps of
 each path, no time to quality, a 64-cell mesh scored on 2000 points.
 """
@@ -164,16 +171,16 @@ def surface_metrics_seconds(cfg: DictConfig, trainer) -> dict:
     (``surface_metrics_s``) with the fused kernel's distances and with the numpy reference's,
     and the chamfer distance each gives (they must agree)."""
     from objnerf.evaluation import surface
-    from objnerf.evaluation.extract import density_level, extract_mesh
+    from objnerf.evaluation.extract import extract_mesh_as_configured
     from objnerf.evaluation.run import FSCORE_THRESHOLDS_M, seen_by_training_views
-    from objnerf.mesh import read_ply
+    from objnerf.mesh import read_mesh
 
     settings, setup = cfg.eval.mesh, trainer.setup
     start = time.perf_counter()
-    mesh = extract_mesh(trainer.field, trainer.grid, settings.resolution, density_level(settings.level_opacity, setup.step))
+    mesh = extract_mesh_as_configured(trainer.field, trainer.grid, settings, setup.step)
     result = {"mesh_extraction_s": time.perf_counter() - start, "mesh_faces": len(mesh.faces),
               "surface_metrics_s": {}, "surface_chamfer_cm": {}}
-    truth, seen = read_ply(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m)
+    truth, seen = read_mesh(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m)
     for label, distance in (("default", surface.distance_to_mesh), ("reference", surface.distance_to_mesh_by_centroids)):
         start = time.perf_counter()
         metrics = surface.surface_metrics(mesh, truth, seen, settings.samples, cfg.seed, FSCORE_THRESHOLDS_M, distance)
@@ -226,12 +233,50 @@ def adam_step_seconds(trainer, repeats: int) -> dict:
     return {label: statistics.median(values[1:]) for label, values in times.items()}
 
 
+def ceilings(threads: int, quick: bool) -> dict:
+    """This machine's float32 FMA peak and copy bandwidth (``csrc/probes.h``), for ratios."""
+    from objnerf import kernels
+
+    ext = kernels.extension()
+    lanes, one, every = ext.fma_peak(threads, 20_000_000 if quick else 200_000_000)
+    copy = ext.copy_bandwidth(256 << 20 if not quick else 32 << 20, threads, 5)
+    return {"vector_bits": int(32 * lanes), "threads": threads,
+            "fma_gmacs_one_thread": lanes * one / 1e9, "fma_gmacs_all_threads": lanes * every / 1e9,
+            "implied_clock_ghz": one / 2e9,  # at two vector FMAs a cycle (two FMA pipes a core)
+            "copy_gb_per_s": copy / 1e9}
+
+
+def mlp_throughput(rows: int, repeats: int) -> dict:
+    """Multiply-adds a second of the field's two MLPs (density 32-64-16, colour 31-64-64-3, the
+    fused float32 kernel the field uses) forward and backward on ``rows`` random rows: three
+    products a layer (forward, input gradient, weight gradient), nominal widths."""
+    from objnerf.train.field.cpu import best_float32_kernel
+    from objnerf.train.field.mlp import BiasFreeMLP
+
+    kernel = best_float32_kernel()
+    nets = [BiasFreeMLP([32, 64, 16], float32_kernel=kernel), BiasFreeMLP([31, 64, 64, 3], float32_kernel=kernel)]
+    generator = torch.Generator().manual_seed(4)
+    inputs = [torch.randn(rows, 32, generator=generator, requires_grad=True), torch.randn(rows, 31, generator=generator)]
+    macs = 3 * rows * sum(w.numel() for net in nets for w in net.weights())
+    times = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        for net, x in zip(nets, inputs):
+            net(x).square().sum().backward()
+        times.append(time.perf_counter() - start)
+    seconds = statistics.median(times[1:])
+    return {"kernel": kernel, "rows": rows, "seconds": seconds, "gmacs": macs / seconds / 1e9}
+
+
 def run(cfg: DictConfig) -> dict:
     quick = cfg.quick
     data_root = Path(os.environ.get("OBJNERF_BENCH_DATA", "results/bench-data"))
     width, height, views, tests = (160, 120, 20, 2) if quick else (cfg.ttq_width, cfg.ttq_height, 100, 10)
     data = render_cup(data_root / f"cup-{width}x{height}-{views}", views, tests, width, height)
     default = compose("train", ["data=unused", "object=unused", "out_dir=unused"]).train
+    threads = provenance.set_threads(default.threads)
+    print("ceilings: FMA peak and copy bandwidth", flush=True)
+    before = ceilings(threads, quick)
     steps = 40 if quick else default.steps
     print(f"paper schedule: {steps} steps of {default.rays_per_step} rays", flush=True)
     trainer, schedule_s, ttq, checks = paper_schedule(data, steps, None if quick else cfg.budget_s, cfg.check_every_s)
@@ -262,6 +307,11 @@ def run(cfg: DictConfig) -> dict:
     result["ratios"] = {k: result[k]["default"] / result[k]["reference"]
                         for k in ("encoding_points_per_s", "train_samples_per_s")}
     result["ratios"]["surface_metrics_s"] = result["surface_metrics_s"]["reference"] / result["surface_metrics_s"]["default"]
+    result["mlp"] = mlp_throughput(int(steady["samples_per_step"]), 3 if quick else 10)
+    after = ceilings(threads, quick)
+    result["ceilings"] = {"start": before, "end": after}
+    peak = max(before["fma_gmacs_all_threads"], after["fma_gmacs_all_threads"])
+    result["ratios"]["mlp_share_of_fma_peak"] = result["mlp"]["gmacs"] / peak
     return result
 
 
@@ -281,6 +331,13 @@ def table(result: dict) -> str:
     rows.append(f"| time_to_quality_s | {'not reached' if ttq is None else f'{ttq:.1f}'} | | |")
     rows.append(f"| paper_schedule_s ({result['paper_schedule']['steps']} steps) | {result['paper_schedule_s']:.1f} | | |")
     rows.append(f"| peak_rss_mb | {result['peak_rss_mb']:.0f} | | |")
+    mlp = result["mlp"]
+    rows.append(f"| mlp_gmacs ({mlp['kernel']}, {mlp['rows']:,} rows) | {mlp['gmacs']:.1f} | | "
+                f"{result['ratios']['mlp_share_of_fma_peak']:.0%} of the FMA peak |")
+    for when, c in result["ceilings"].items():
+        rows.append(f"| ceilings at the {when}: FMA peak G multiply-adds/s ({c['vector_bits']}-bit; one thread; "
+                    f"{c['threads']} threads) | {c['fma_gmacs_one_thread']:.1f}; {c['fma_gmacs_all_threads']:.1f} | | "
+                    f"clock {c['implied_clock_ghz']:.2f} GHz, copy {c['copy_gb_per_s']:.1f} GB/s |")
     return "\n".join(rows) + f"\n\ndataset: {result['dataset']}\nmachine: {result['machine']}"
 
 

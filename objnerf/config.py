@@ -262,6 +262,10 @@ class TrainSettings:
 class MeshSettings:
     resolution: int = MISSING
     level_opacity: float = MISSING
+    outer_only: bool = MISSING  # the outer surface: the field's unseen inside filled
+    closing_opacity: float = MISSING
+    skirt_steps: float = MISSING  # the soft edge left as it is, in marching steps from the outside
+    max_faces: Optional[int] = MISSING
     samples: int = MISSING
     visibility_tolerance_m: float = MISSING
 
@@ -271,6 +275,7 @@ class EvalSettings:
     split: str = MISSING  # test | train
     test_poses: str = MISSING  # estimated | ground_truth
     amodal: bool = MISSING  # score against gt_amodal where a frame has it
+    occluded: str = MISSING  # leave_out | score: another object's pixels in front, without amodal truth
     max_views: Optional[int] = MISSING
     previews: int = MISSING
     opacity_threshold: float = MISSING
@@ -337,13 +342,15 @@ class ReportApp:
 class IngestApp:
     """``python -m objnerf.ingest``: a COLMAP or nerfstudio capture as a dataset folder."""
 
-    format: str = MISSING  # nerfstudio | colmap
+    format: str = MISSING  # nerfstudio | colmap | blender
     source: str = MISSING
     out_dir: str = MISSING
-    instances: str = MISSING  # folder of instance-id PNGs named like the images
+    instances: str = MISSING  # folder of instance-id PNGs named like the images, or alpha
+    background: Any = MISSING  # instances=alpha: [R, G, B] in 0..1, or random
+    drop_missing: bool = MISSING  # drop frames with a missing file, and list them
     depths: Optional[str] = None  # folder of depth images named like the images
     depth_scale: Optional[float] = None  # depth-file value to metres
-    objects: Optional[str] = None  # JSON {"1": "ball", ...}
+    objects: Optional[str] = None  # JSON {"1": "ball", ...} or {"1": {"name": "ball", "aabb": [[...], [...]]}}
     test_every: int = MISSING
     test_list: Optional[str] = None  # text file of held-out image names, one a line
     metric: bool = MISSING  # rescale the world to the depth maps when they disagree

@@ -21,6 +21,7 @@ import numpy as np
 from objnerf import io
 from objnerf.errors import DatasetError, ObjnerfError
 from objnerf.geometry import rigid_transform_problem
+from objnerf.mesh import read_mesh
 
 TRANSFORMS = "transforms.json"
 SPLITS = ("train", "test")
@@ -290,6 +291,10 @@ def validate_files(dataset: Dataset, file: Path) -> None:
     for index, obj in enumerate(dataset.objects):
         if obj.mesh_path is not None:
             _require_file(obj.mesh_path, f"{file}: objects[{index}].mesh_path")
+            try:  # read now: an unreadable mesh must stop a run before it trains, not after
+                read_mesh(obj.mesh_path)
+            except ObjnerfError as error:
+                raise DatasetError(obj.mesh_path, f"{error.what} ({file}: objects[{index}].mesh_path)") from None
     for index, frame in enumerate(dataset.frames):
         where = f"{file}: frames[{index}]"
         _require_file(frame.image_path, f"{where}.file_path")

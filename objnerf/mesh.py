@@ -1,8 +1,8 @@
 """Triangle meshes as two arrays, with the few operations the project needs.
 
 A :class:`TriMesh` is ``vertices`` (V x 3 float64, metres) and ``faces`` (F x 3 int, counter-
-clockwise seen from outside where a mesh is closed). Ground-truth meshes are written as binary
-PLY in the world frame (docs/interface.md, ``meshes/NAME.ply``).
+clockwise seen from outside where a mesh is closed). Meshes are written as binary PLY in the world
+frame (docs/interface.md, ``meshes/NAME.ply``) and read in any format trimesh reads.
 """
 
 from __future__ import annotations
@@ -60,33 +60,25 @@ def write_ply(path: Path, mesh: TriMesh) -> None:
         handle.write(faces.tobytes())
 
 
-def read_ply(path: Path) -> TriMesh:
-    """Read what :func:`write_ply` writes (binary little-endian, triangles only)."""
-    with open(path, "rb") as handle:
-        if handle.readline().strip() != b"ply":
-            raise ObjnerfError(path, "not a PLY file")
-        n_vertices = n_faces = None
-        fmt = None
-        while True:
-            line = handle.readline()
-            if not line:
-                raise ObjnerfError(path, "PLY header has no end_header")
-            words = line.split()
-            if words[:1] == [b"format"]:
-                fmt = words[1]
-            elif words[:2] == [b"element", b"vertex"]:
-                n_vertices = int(words[2])
-            elif words[:2] == [b"element", b"face"]:
-                n_faces = int(words[2])
-            elif words[:1] == [b"end_header"]:
-                break
-        if fmt != b"binary_little_endian" or n_vertices is None or n_faces is None:
-            raise ObjnerfError(path, "only binary little-endian PLY with vertices and faces is supported")
-        vertices = np.frombuffer(handle.read(12 * n_vertices), dtype="<f4").reshape(n_vertices, 3)
-        faces = np.frombuffer(handle.read(13 * n_faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    if np.any(faces["n"] != 3):
-        raise ObjnerfError(path, "only triangle faces are supported")
-    return TriMesh(vertices.astype(np.float64), faces["idx"].astype(np.int64))
+def read_mesh(path: Path) -> TriMesh:
+    """A triangle mesh from any file trimesh reads: PLY (ASCII or binary, either byte order, any
+    element order and extra properties), OBJ, STL, OFF, glTF. Polygons come back as triangles and
+    a scene's meshes as one; a file that holds no triangle is an error."""
+    import trimesh
+
+    try:
+        # process=False: the vertices as written, nothing merged or reordered
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as error:  # trimesh raises whatever its parser does
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ObjnerfError(path, f"not a mesh trimesh can read ({reason})") from None
+    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ObjnerfError(path, "holds no triangles")
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    if not np.isfinite(vertices).all():
+        raise ObjnerfError(path, "has vertices that are not finite")
+    return TriMesh(vertices, faces)
 
 
 def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:

@@ -288,7 +288,7 @@ def check_stage_configs(profile: Profile, experiments: dict[str, Experiment]) ->
 
 @dataclass(frozen=True)
 class UserScene:
-    """``snakemake user_scene --config scene=PATH format=colmap|nerfstudio instances=DIR ...``:
+    """``snakemake user_scene --config scene=PATH format=colmap|nerfstudio|blender instances=DIR|alpha ...``:
     a capture to ingest, train one NeRF per object of, and report on (``results/user/NAME/``)."""
 
     name: str
@@ -298,6 +298,8 @@ class UserScene:
     depths: Optional[str] = None
     depth_scale: Optional[float] = None
     objects: Optional[str] = None
+    background: Optional[str] = None  # instances=alpha: "R,G,B" in 0..1, or "random"
+    drop_missing: bool = False
     train: tuple[str, ...] = ()  # extra train-stage overrides, e.g. ("train.steps=500",)
 
     @property
@@ -310,20 +312,28 @@ def user_scene(config: dict) -> UserScene:
     missing = [key for key in ("scene", "format", "instances") if not config.get(key)]
     if missing:
         raise ValueError(f"user_scene needs --config {' '.join(f'{k}=...' for k in missing)} "
-                         "(scene=PATH format=colmap|nerfstudio instances=DIR [depths=DIR depth_scale=0.001] [objects=FILE.json])")
+                         "(scene=PATH format=colmap|nerfstudio|blender instances=DIR|alpha [depths=DIR depth_scale=0.001] "
+                         "[objects=FILE.json] [background=R,G,B|random] [drop_missing=true])")
     source = Path(config["scene"]).absolute()
     name = config.get("name") or source.name
     if not re.fullmatch(r"[A-Za-z0-9._\-]+", name):
         raise ValueError(f"name={name!r}: a scene name may hold letters, digits, '.', '_' and '-' only (give --config name=...)")
     absolute = lambda key: None if not config.get(key) else str(Path(config[key]).absolute())
-    return UserScene(name=name, source=str(source), format=config["format"], instances=absolute("instances"),
+    instances = "alpha" if config["instances"] == "alpha" else absolute("instances")
+    return UserScene(name=name, source=str(source), format=config["format"], instances=instances,
                      depths=absolute("depths"), depth_scale=config.get("depth_scale"), objects=absolute("objects"),
+                     background=None if config.get("background") in (None, "") else str(config["background"]),
+                     drop_missing=bool(config.get("drop_missing", False)),
                      train=tuple(config.get("train_overrides", "").split()))
 
 
 def ingest_args(scene: UserScene) -> list[str]:
     args = [f"format={scene.format}", f"source={scene.source}", f"instances={scene.instances}"]
     args += [f"{key}={getattr(scene, key)}" for key in ("depths", "depth_scale", "objects") if getattr(scene, key) is not None]
+    if scene.background is not None:  # "R,G,B" on the workflow's command line, a list to Hydra
+        args.append("background=random" if scene.background == "random" else f"background=[{scene.background}]")
+    if scene.drop_missing:
+        args.append("drop_missing=true")
     return args
 
 

@@ -6,11 +6,12 @@ piecewise-constant colour cells. Every pixel's colour, z-depth and instance id c
 exact ray per pixel centre, so the data is 3D-consistent by construction. Test views also carry
 each object's amodal truth (``gt_amodal``: the object cast alone).
 
-    python -m tests.analytic_scene OUT_DIR        # writes the default scene (60 + 8 views)
+    python -m tests.analytic_scene OUT_DIR [OBJECT ...]   # the default scene (60 + 8 views), or only OBJECTs
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 from objnerf import io
 from objnerf.dataset import AmodalTruth, Dataset, DatasetWriter, Frame, Intrinsics, SceneObject
 from objnerf.geometry import look_at
+from objnerf.mesh import TriMesh, write_ply
 
 SPHERE_CENTRE = np.array([0.0, 0.0, 0.07])
 SPHERE_RADIUS = 0.07
@@ -138,6 +140,16 @@ def loose_box(tight: np.ndarray, growth: float) -> np.ndarray:
     return np.stack([tight[0] - pad, tight[1] + pad])
 
 
+def true_mesh(name: str) -> TriMesh:
+    """The object's surface as a mesh, for the surface metrics: an icosphere five times
+    subdivided (its faces lie within 0.002 cm of the sphere) or the crate's box."""
+    import trimesh
+
+    shape = (trimesh.creation.icosphere(subdivisions=5, radius=SPHERE_RADIUS).apply_translation(SPHERE_CENTRE)
+             if name == "sphere" else trimesh.creation.box(bounds=CRATE))
+    return TriMesh(np.asarray(shape.vertices, dtype=np.float64), np.asarray(shape.faces, dtype=np.int64))
+
+
 def write_analytic_scene(out_dir: Path, spec: SceneSpec = SceneSpec()) -> Path:
     """Ray-cast the scene and write it as a dataset folder (docs/interface.md) at ``out_dir``."""
     rng = np.random.default_rng(spec.seed)
@@ -147,9 +159,12 @@ def write_analytic_scene(out_dir: Path, spec: SceneSpec = SceneSpec()) -> Path:
     camera_dirs = np.stack([(u - intrinsics.cx) / focal, -(v - intrinsics.cy) / focal, -np.ones_like(u)], -1).reshape(-1, 3)
     tight = {"sphere": np.stack([SPHERE_CENTRE - SPHERE_RADIUS, SPHERE_CENTRE + SPHERE_RADIUS]), "crate": CRATE}
     ids = {"sphere": SPHERE_ID, "crate": CRATE_ID}
-    objects = [SceneObject(ids[name], name, loose_box(tight[name], spec.loose_growth), tight[name])
-               for name in spec.objects]
     with DatasetWriter(out_dir) as writer:
+        objects = []
+        for name in spec.objects:
+            write_ply(writer.staged(f"meshes/{name}.ply"), true_mesh(name))
+            objects.append(SceneObject(ids[name], name, loose_box(tight[name], spec.loose_growth), tight[name],
+                                       mesh_path=writer.final(f"meshes/{name}.ply")))
         frames = []
         for index, c2w in enumerate(camera_poses(spec, rng)):
             directions = camera_dirs @ c2w[:3, :3].T
@@ -180,5 +195,32 @@ def write_analytic_scene(out_dir: Path, spec: SceneSpec = SceneSpec()) -> Path:
     return Path(out_dir)
 
 
+def write_blender_capture(dataset_dir: Path, out_dir: Path, object_id: int = SPHERE_ID) -> Path:
+    """The analytic dataset at ``dataset_dir`` in NeRF's Blender layout: ``transforms_train.json``,
+    ``transforms_val.json`` (one frame) and ``transforms_test.json`` with ``camera_angle_x`` and
+    OpenGL camera-to-world matrices, frames naming their images without the extension
+    (``./train/r_0``), RGBA PNGs whose alpha is the object's mask."""
+    import cv2
+
+    from objnerf.dataset import load_dataset
+
+    dataset = load_dataset(dataset_dir)
+    k = dataset.intrinsics
+    angle = 2.0 * np.arctan(k.w / (2.0 * k.fl_x))
+    splits = {"train": dataset.split("train"), "val": dataset.split("test")[:1], "test": dataset.split("test")}
+    for split, frames in splits.items():
+        (out_dir / split).mkdir(parents=True, exist_ok=True)
+        records = []
+        for index, frame in enumerate(frames):
+            alpha = np.where(io.read_instances(frame.instance_path) == object_id, 255, 0).astype(np.uint8)
+            rgba = np.concatenate([io.read_rgb(frame.image_path), alpha[..., None]], axis=-1)
+            cv2.imwrite(str(out_dir / split / f"r_{index}.png"), np.ascontiguousarray(rgba[:, :, [2, 1, 0, 3]]))
+            records.append({"file_path": f"./{split}/r_{index}", "rotation": 0.0,
+                            "transform_matrix": np.asarray(frame.transform_matrix).tolist()})
+        (out_dir / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": angle, "frames": records}, indent=1))
+    return out_dir
+
+
 if __name__ == "__main__":
-    write_analytic_scene(Path(sys.argv[1]))
+    names = tuple(sys.argv[2:]) or SceneSpec.objects
+    write_analytic_scene(Path(sys.argv[1]), SceneSpec(objects=names))

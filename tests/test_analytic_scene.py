@@ -85,15 +85,48 @@ def test_dark_crate_keeps_its_colour(analytic_scene):
 
 @pytest.mark.parametrize("name", ["sphere", "crate"])
 def test_every_object_trains(analytic_scene, tmp_path, name):
-    """Default settings but a shorter schedule (the full one takes minutes a run): IoU and
-    depth MAE on the test views, scored against each object's amodal truth."""
+    """Default settings but a shorter schedule (300 steps of 2048 rays; the full one takes minutes a run): IoU and
+    depth MAE on the test views, scored against each object's amodal truth; and its mesh, the
+    outer surface (``objnerf/evaluation/extract.py``), against the true one. Raw, the ball's level
+    set held its inside too: accuracy 1.07 cm and F-score 0.75 at 1 cm after 800 steps."""
     out = tmp_path / name
     result = run_stage("objnerf.train", f"data={analytic_scene}", f"object={name}", f"out_dir={out}",
-                       "train.steps=300")
+                       "train.steps=300", "train.rays_per_step=2048")
     assert result.returncode == 0, result.stderr[-2000:]
     metrics = io.read_json(out / "metrics.json")
     assert metrics["iou"] >= 0.95, metrics
     assert metrics["depth_mae_cm"] <= 1.0, metrics
+    assert metrics["accuracy_cm"] <= 0.3 and metrics["fscore_1cm"] >= 0.95, metrics
+    assert metrics["mesh_faces"] <= 100_000, metrics
+    assert metrics["eval_masked_pixels"] == 0 and set(metrics["eval_truth"].values()) == {"amodal"}
+    # the same renders scored as a capture without amodal truth would be: with the masked
+    # region left out within a point of the amodal IoU; counted, the crate loses what the ball hides
+    iou = {how: rescored_iou(analytic_scene, out, name, how) for how in ("amodal", "leave_out", "score")}
+    assert iou["amodal"] == pytest.approx(metrics["iou"], abs=1e-9)
+    assert abs(iou["leave_out"] - iou["amodal"]) <= 0.01, iou
+    if name == "crate":
+        assert iou["amodal"] - iou["score"] > 0.01, iou
+
+
+def rescored_iou(dataset_dir: Path, run: Path, name: str, how: str) -> float:
+    from objnerf.evaluation.run import RenderedView, occluded_region, pooled_metrics, score_view
+
+    dataset = load_dataset(dataset_dir)
+    target = dataset.object_named(name)
+    scores = []
+    for frame in dataset.split("test"):
+        opacity = np.load(run / "renders" / f"{frame.name}_opacity.npy")
+        depth = np.load(run / "renders" / f"{frame.name}_depth.npy")
+        view = RenderedView(np.zeros(opacity.shape + (3,)), opacity, depth, depth)
+        visible = io.read_instances(frame.gt_instance_path) == target.id
+        rgb = io.read_rgb(frame.image_path)
+        if how == "amodal":
+            truth = frame.gt_amodal[target.id]
+            scores.append(score_view(view, io.read_mask(truth.mask_path), io.read_depth(truth.depth_path), rgb, 0.5, visible))
+        else:
+            left_out = occluded_region(dataset, frame, target, frame.transform_matrix) if how == "leave_out" else None
+            scores.append(score_view(view, visible, io.read_depth(frame.depth_path), rgb, 0.5, visible, left_out))
+    return pooled_metrics(scores)["iou"]
 
 
 def test_evaluation_scores_against_the_amodal_truth_unless_told_not_to(analytic_scene):

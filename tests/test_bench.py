@@ -28,7 +28,32 @@ def test_the_bench_runs_and_writes_the_contract_json(tmp_path: Path, monkeypatch
     assert bench["time_to_quality_s"] is None and "cores" in bench["machine"]
     assert provenance.cpu_identity() in bench["machine"]
     assert "| train_samples_per_s |" in result.stdout
+    for when in ("start", "end"):  # the ceilings beside the figures, from the same run
+        ceiling = bench["ceilings"][when]
+        assert ceiling["vector_bits"] in (256, 512) and ceiling["fma_gmacs_all_threads"] >= ceiling["fma_gmacs_one_thread"] > 0
+        assert ceiling["copy_gb_per_s"] > 0 and 0.5 < ceiling["implied_clock_ghz"] < 6.0
+    assert bench["mlp"]["gmacs"] > 0 and 0 < bench["ratios"]["mlp_share_of_fma_peak"] < 1.5
     _check_the_spread_of_bench_runs(bench, tmp_path)
+
+
+def test_the_fma_probe_agrees_with_a_closed_form():
+    """The probe's rate against the closed form of a core: at two vector FMAs a cycle (two FMA
+    pipes, as every AVX2 core of the last decade has) it implies a clock between 0.5 and 6 GHz.
+    A probe that timed stores, or miscounted its chains, falls outside."""
+    from objnerf import kernels
+
+    lanes, one, every = kernels.extension().fma_peak(1, 20_000_000)
+    assert lanes in (8.0, 16.0)
+    assert 0.5e9 < one / 2 < 6e9 and 0.5e9 < every / 2 < 6e9
+
+
+def test_the_gpu_bench_says_so_where_there_is_no_gpu():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU: make bench-gpu measures it instead of refusing")
+    result = run_stage("objnerf.bench_gpu")
+    assert result.returncode == 0 and result.stdout.strip().count("\n") == 0 and "no CUDA device" in result.stdout
 
 
 SAPPHIRE_RAPIDS_CPUINFO = """processor\t: 0

@@ -47,7 +47,8 @@ def test_mesh_level_sweep(cup_close: Path, tmp_path: Path):
     out = tmp_path / "sweep.json"
     run_script("mesh_level_sweep.py", "cup", cup_close, out, "24,32", "train.steps=40", *TINY_TRAIN)
     rows = json.loads(out.read_text())
-    assert {(r["resolution"], r["level_opacity"]) for r in rows} == {(r, l) for r in (24, 32) for l in (0.05, 0.2, 0.5, 0.8, 0.95)}
+    assert {(r["resolution"], r["level_opacity"], r["outer_only"], r["max_faces"] is None) for r in rows} == {
+        (r, l, o, m) for r in (24, 32) for l in (0.05, 0.2, 0.5, 0.8, 0.95) for o in (False, True) for m in (False, True)}
     assert all(r["faces"] >= 0 and "chamfer_cm" in r for r in rows)
 
 
@@ -72,9 +73,11 @@ def test_fma_peak_builds_and_runs(tmp_path: Path):
     if compiler is None:
         pytest.skip("no g++ on this machine to build benchmarks/fma_peak.cpp")
     binary = tmp_path / "fma_peak"
-    subprocess.run([compiler, "-O2", "-march=native", "-fopenmp", str(BENCHMARKS / "fma_peak.cpp"), "-o", str(binary)],
+    subprocess.run([compiler, "-O3", "-march=native", "-fopenmp", str(BENCHMARKS / "fma_peak.cpp"), "-o", str(binary)],
                    check=True, capture_output=True, timeout=120)
     out = subprocess.run([str(binary)], capture_output=True, text=True, timeout=120, env=dict(os.environ, OMP_NUM_THREADS="2"))
     assert out.returncode == 0, out.stderr
     rates = [float(x) for x in re.findall(r"([\d.]+) G vector FMA/s", out.stdout)]
     assert len(rates) == 2 and all(rate > 0 for rate in rates), out.stdout
+    clock = float(re.search(r"([\d.]+) GHz at 2 FMAs a cycle", out.stdout).group(1))
+    assert 0.5 < clock < 6.0 and float(re.search(r"([\d.]+) GB/s", out.stdout).group(1)) > 0, out.stdout

@@ -28,7 +28,7 @@ FLOORS = [
     ("objnerf.evaluation.extract", "objnerf.evaluation.run"),
     ("objnerf.report",),
     ("objnerf.cli",),
-    ("objnerf.workflow", "objnerf.export", "objnerf.bench", "objnerf.bench_spread"),
+    ("objnerf.workflow", "objnerf.job_resources", "objnerf.export", "objnerf.bench", "objnerf.bench_spread", "objnerf.bench_gpu"),
 ]
 TOP = len(FLOORS)
 PACKAGE_ROOTS = ("objnerf", "objnerf.train", "objnerf.evaluation")  # namespaces of several floors

@@ -16,7 +16,7 @@ from objnerf import io
 from objnerf.cli import compose
 from objnerf.dataset import load_dataset
 from objnerf.geometry import pixel_rays, project
-from objnerf.mesh import point_triangle_distance, read_ply
+from objnerf.mesh import point_triangle_distance, read_mesh
 from objnerf.render import shapes
 from objnerf.render.cameras import hemisphere_rig
 from tests.conftest import REPO, TINY_RENDER, render_once, run_stage
@@ -47,7 +47,7 @@ def back_project(dataset, frame, pixels_v, pixels_u):
 
 def test_depth_lands_on_the_named_object(diorama: Path):
     dataset = load_dataset(diorama)
-    meshes = {obj.id: read_ply(diorama / "meshes" / f"{obj.name}.ply") for obj in dataset.objects}
+    meshes = {obj.id: read_mesh(diorama / "meshes" / f"{obj.name}.ply") for obj in dataset.objects}
     rng = np.random.default_rng(0)
     checked = {obj.id: 0 for obj in dataset.objects}
     for frame in dataset.frames:
@@ -113,7 +113,7 @@ def test_outputs_follow_the_contract(diorama: Path):
     assert [f.split for f in dataset.frames] == ["train"] * 3 + ["test"]
     assert {obj.name for obj in dataset.objects} == {"laptop", "book", "cup", "bluebell"}
     for obj in dataset.objects:
-        mesh = read_ply(diorama / "meshes" / f"{obj.name}.ply")
+        mesh = read_mesh(diorama / "meshes" / f"{obj.name}.ply")
         np.testing.assert_allclose(mesh.bounds(), obj.aabb_tight, atol=1e-6)  # float32 PLY
         assert np.all(obj.aabb[0] < obj.aabb_tight[0]) and np.all(obj.aabb[1] > obj.aabb_tight[1])
     report = json.loads((diorama / "report.json").read_text())

@@ -11,7 +11,7 @@ import trimesh
 
 from objnerf import kernels
 from objnerf.dataset import Intrinsics
-from objnerf.evaluation.extract import density_grid, density_level, extract_mesh
+from objnerf.evaluation.extract import density_grid, density_level, extract_mesh, fill_inside, outside, surface_mesh
 from objnerf.evaluation.surface import (
     distance_to_mesh,
     distance_to_mesh_by_centroids,
@@ -196,3 +196,89 @@ def test_density_level_is_the_opacity_of_one_step():
     step = 0.002
     sigma = density_level(0.5, step)
     assert 1 - math.exp(-sigma * step) == pytest.approx(0.5)
+
+
+class HollowBall(AnalyticBall):
+    """A shell between radii 1.5 and 3 cm (edges 0.1 mm soft) around an empty cavity, as a
+    field's unseen inside can be, with a hole through it at +x: density 100 there, below the
+    surface level, the way a fill at the surface level would leak in."""
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        radius = positions.norm(dim=-1)
+        shell = torch.sigmoid((0.03 - radius) / 1e-4) * torch.sigmoid((radius - 0.015) / 1e-4)
+        return torch.where(positions[:, 0] > 0.01, 100.0, 1e4) * shell
+
+
+class SolidBall(AnalyticBall):
+    """A ball of radius 3 cm with a sharp edge: 10^4 inside, 0 outside."""
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        return torch.where(positions.norm(dim=-1) < 0.03, 1e4, 0.0)
+
+
+def radii_of(mesh: TriMesh) -> np.ndarray:
+    return np.linalg.norm(mesh.vertices, axis=1)
+
+
+def test_the_fill_cuts_away_an_inner_shell_and_closes_a_soft_patch():
+    """Raw, the level set is two spheres (3 cm, and the cavity's 1.5 cm) with a hole where the
+    shell is soft; filled, it is the 3 cm sphere alone, whole."""
+    raw = extract_mesh(HollowBall(), EveryCellOccupied(), 100, 5e3)
+    assert (radii_of(raw) < 0.017).mean() > 0.1  # the cavity's surface is there
+    assert (raw.vertices[:, 0] > 0.029).sum() == 0  # and the soft patch is a hole
+    outer = extract_mesh(HollowBall(), EveryCellOccupied(), 100, 5e3, closing_level=10.0)
+    # within a cell (1 mm) of the outer sphere, and all of it: no hole at +x
+    assert np.abs(radii_of(outer) - 0.03).max() < 1.5e-3
+    assert outer.vertices[:, 0].max() > 0.0295
+    metrics = surface_metrics(outer, sphere(0.03, subdivisions=5), everything, 20000, 0, THRESHOLDS)
+    assert metrics["accuracy_cm"] < 0.1 and metrics["fscore_5mm"] == 1.0  # a cell is 0.1 cm
+    # with a 3 mm skirt the hole's surface sits up to 3 cells in, and the cavity is still gone
+    skirted = extract_mesh(HollowBall(), EveryCellOccupied(), 100, 5e3, closing_level=10.0, skirt_m=0.003)
+    assert radii_of(skirted).min() > 0.03 - 0.004 and outer.vertices[:, 0].max() > 0.0295
+
+
+def test_a_closing_level_above_the_hole_leaks_into_the_cavity():
+    """The hole (density 100) is a way in for a closing level above 100: the cavity then counts
+    as outside and its surface stays."""
+    values, _, _ = density_grid(HollowBall(), EveryCellOccupied(), 60)
+    centre = tuple(n // 2 for n in values.shape)
+    assert not outside(values, 10.0)[centre]
+    assert outside(values, 200.0)[centre]
+
+
+def test_the_fill_leaves_a_field_without_an_inside_unchanged():
+    values, origin, cell = density_grid(SolidBall(), EveryCellOccupied(), 80)
+    filled, raised = fill_inside(values, 5e3, 10.0)
+    assert raised == 0
+    np.testing.assert_array_equal(filled, values)
+    raw, outer = surface_mesh(values, origin, cell, 5e3), surface_mesh(filled, origin, cell, 5e3)
+    np.testing.assert_array_equal(raw.vertices, outer.vertices)
+    np.testing.assert_array_equal(raw.faces, outer.faces)
+    assert len(raw.faces) > 1000
+
+
+def test_the_soft_edge_is_kept_within_the_skirt_and_fattens_the_surface_without_it():
+    """The 1 mm soft ball: its density falls from 5000 (the 3 cm sphere) to 10 over 7 mm. With a
+    skirt that deep the edge is left as it is and the level set is the sphere, unchanged;
+    with none, the fill counts the edge as the object and the surface moves out towards the
+    radius where the density is 10. (The skirt counts 6-connected steps: 7 mm along a diagonal
+    is 7 sqrt(3), about 12.1 of them.)"""
+    values, origin, cell = density_grid(AnalyticBall(), EveryCellOccupied(), 100)
+    kept, raised = fill_inside(values, 5e3, 10.0, skirt_cells=13)
+    assert raised == 0
+    np.testing.assert_array_equal(kept, values)
+    filled, raised = fill_inside(values, 5e3, 10.0)
+    assert raised > 0
+    radii = radii_of(surface_mesh(filled, origin, cell, 5e3))
+    closing_radius = 0.03 + 0.001 * math.log(1e4 / 10.0 - 1)  # where 10^4 sigmoid((3 cm - r) / 1 mm) = 10
+    assert radii.min() > 0.03 - 1e-3 and radii.max() < closing_radius + 1e-3 and radii.mean() > 0.031
+
+
+def test_decimation_keeps_the_closed_form_ball():
+    """A tenth of the faces, and still within 0.01 cm of the sphere on average."""
+    values, origin, cell = density_grid(AnalyticBall(), EveryCellOccupied(), 100)
+    full = surface_mesh(values, origin, cell, 5e3)
+    fewer = surface_mesh(values, origin, cell, 5e3, max_faces=len(full.faces) // 10)
+    assert len(fewer.faces) <= len(full.faces) // 10
+    metrics = surface_metrics(fewer, sphere(0.03, subdivisions=5), everything, 20000, 0, THRESHOLDS)
+    assert metrics["accuracy_cm"] < 0.01 and metrics["completeness_cm"] < 0.01

@@ -48,9 +48,9 @@ def test_overfit_a_tiny_object(cup_close: Path, tmp_path: Path):
     # the surface, in the world frame and in metres: its box is the cup's (below the table top,
     # which no view sees, the field may leave a little), its metrics sane
     from objnerf.dataset import load_dataset
-    from objnerf.mesh import read_ply
+    from objnerf.mesh import read_mesh
 
-    mesh = read_ply(out / "mesh.ply")
+    mesh = read_mesh(out / "mesh.ply")
     tight = load_dataset(cup_close).object_named("cup").aabb_tight
     assert len(mesh.faces) == metrics["mesh_faces"] > 0
     assert np.abs(mesh.bounds() - tight)[:, :2].max() < 0.003 and np.abs(mesh.bounds() - tight).max() < 0.02, (mesh.bounds(), tight)

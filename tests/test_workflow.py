@@ -11,11 +11,13 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from objnerf import workflow as study
+from objnerf.job_resources import job_resources
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.slow  # every test here runs Snakemake, most of them the whole tiny DAG
@@ -80,10 +82,10 @@ def test_the_paper_profile_trains_the_papers_method_only():
         assert train.steps == 2000 and train.field.levels == 16 and train.field.log2_table_size == 19, args
 
 
-def test_a_tiny_dag_end_to_end(tmp_path: Path):
-    results = tmp_path / "results"
-    result = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}")
-    assert result.returncode == 0, result.stderr[-4000:]
+def test_a_tiny_dag_end_to_end(tiny_dag_killed_and_rerun):
+    """Every output of the whole tiny DAG, as the kill-and-rerun fixture below leaves it (a run
+    that was killed three times must end where an uninterrupted one does)."""
+    results = tiny_dag_killed_and_rerun.results
     with open(results / "metrics.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert {row["experiment"] for row in rows} == {"baseline", "instance_noise", "pose_noise", "constrained", "mask_robust"}
@@ -108,6 +110,8 @@ def test_a_tiny_dag_end_to_end(tmp_path: Path):
     table = (results / "report" / "table2.md").read_text()
     assert "0.5 ± 0.3" in table and "Segmenter" in table  # the paper's values beside ours
     assert "| paper |" in table and "| ours |" in table and f"at commit {head}" in table  # both methods, one commit
+    assert all(int(row["eval_masked_pixels"]) >= 0 for row in rows)
+    assert ("No pixel was left out" in table) == all(int(row["eval_masked_pixels"]) == 0 for row in rows)
     findings = (results / "report" / "findings.md").read_text()
     assert findings.index("# Method: the paper's") < findings.index("# Method: ours") and f"at commit {head}" in findings
     # every job's time and memory (benchmark:), one file per job of every rule
@@ -133,12 +137,19 @@ KILL_MOMENTS = {
 }
 
 
-def test_kill_at_several_moments_and_rerun_finishes(tmp_path: Path):
-    """Kill the whole workflow (SIGKILL to its process group) at each moment of KILL_MOMENTS in
-    turn, rerunning in between; the last rerun finishes with every output whole, nothing
-    partial left anywhere, and no finished render made again."""
-    results = tmp_path / "results"
-    args = [*SNAKEMAKE, "--cores", "1", "reproduce_all", "--config", "profile=tiny", f"results={results}",
+@dataclass
+class KilledAndRerun:
+    results: Path
+    killed_at: list
+    stamps: dict
+
+
+@pytest.fixture(scope="module")
+def tiny_dag_killed_and_rerun(tmp_path_factory) -> KilledAndRerun:
+    """The tiny DAG killed (SIGKILL to its process group) at each moment of KILL_MOMENTS in turn,
+    rerun in between, and rerun to the end."""
+    results = tmp_path_factory.mktemp("killed") / "results"
+    args = [*SNAKEMAKE, "--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}",
             "--rerun-incomplete"]
     killed_at, stamps = [], {}
     for attempt in range(len(KILL_MOMENTS) + 1):
@@ -158,6 +169,14 @@ def test_kill_at_several_moments_and_rerun_finishes(tmp_path: Path):
         for path in results.glob("datasets/*/render/transforms.json"):
             stamps.setdefault(path, path.stat().st_mtime_ns)
         assert snakemake("--unlock", "--config", "profile=tiny", f"results={results}").returncode == 0
+    return KilledAndRerun(results, killed_at, stamps)
+
+
+def test_kill_at_several_moments_and_rerun_finishes(tiny_dag_killed_and_rerun):
+    """The last rerun finishes with every output whole, nothing partial left anywhere, and no
+    finished render made again."""
+    results, killed_at, stamps = (tiny_dag_killed_and_rerun.results, tiny_dag_killed_and_rerun.killed_at,
+                                  tiny_dag_killed_and_rerun.stamps)
     assert sorted(killed_at) == sorted(KILL_MOMENTS), f"killed at {killed_at} only"
     assert (results / "report" / "table2.md").exists() and (results / "metrics.csv").exists()
     for path, stamp in stamps.items():
@@ -225,6 +244,21 @@ def test_slurm_profile_dry_run():
     assert jobs["train"] == len({run.run_dir for run in runs})  # the whole paper study, each run once
     assert jobs["render"] == len({run.scene for run in runs})
     assert jobs["total"] == sum(count for name, count in jobs.items() if name != "total")
+
+
+def test_each_job_asks_for_its_measured_resources_and_a_retry_for_more_memory():
+    """The rules' mem_mb, runtime, cpus_per_task and threads are objnerf/conf/resources.yaml's
+    for the profile that runs; a second attempt asks for twice the memory."""
+    measured = job_resources("tiny", "train")
+    for attempt in (1, 2):
+        result = snakemake("-n", "-p", "--attempt", str(attempt), "--profile", "workflow/profiles/slurm", "reproduce_all",
+                           "--config", "profile=tiny", "results=/nonexistent/results")
+        assert result.returncode == 0, result.stderr[-3000:]
+        train = result.stdout[result.stdout.index("rule train:"):]
+        resources = dict(item.split("=", 1) for item in train[train.index("resources: ") + 11:].splitlines()[0].split(", "))
+        assert int(resources["mem_mb"]) == measured.mem_mb * attempt
+        assert int(resources["runtime"]) == measured.runtime and int(resources["cpus_per_task"]) == measured.cpus_per_task
+        assert f"'train.threads={measured.cpus_per_task}'" in train.split("rule ", 2)[1]
 
 
 def test_a_profiles_null_reaches_training_as_null():

@@ -7,7 +7,10 @@
 - ``psnr``: of the rendered colour inside the true mask, where the image shows the object.
 
 The equations are :mod:`objnerf.evaluation.image`. The true mask and depth of a view are the object's
-amodal truth where the frame has one (``gt_amodal``), else the instance map and depth map.
+amodal truth where the frame has one (``gt_amodal``), else the instance map and depth map. Without
+amodal truth, the pixels where another object may hide this one (the masked region ``R_m``, by
+the rule training uses, :func:`occluded_region`) say nothing about it, and every metric leaves
+them out (``eval.occluded: leave_out``; ``score`` counts them, as the visible mask says).
 
 Rendered z-depth is the expected termination distance given the ray terminates,
 ``(sum w_i t_i / sum w_i) cos(theta)``, where ``theta`` is the angle between the ray and the
@@ -33,8 +36,8 @@ from objnerf import io
 from objnerf.dataset import Dataset, Frame, Intrinsics, SceneObject
 from objnerf.evaluation import image as metrics
 from objnerf.evaluation.poses import aligned_pose_error_summary, pose_error_summary
-from objnerf.train.engine.data import box_window
-from objnerf.train.engine.rays import camera_directions, intersect_aabb, se3_exp, world_rays
+from objnerf.train.engine.data import box_window, pixel_regions
+from objnerf.train.engine.rays import MASKED, camera_directions, intersect_aabb, se3_exp, world_rays
 from objnerf.train.field.nerf import ObjectField
 from objnerf.train.renderer import render_rays
 from objnerf.train.sampling.occupancy import OccupancyGrid
@@ -118,12 +121,14 @@ class ViewScores:
 
 
 def score_view(view: RenderedView, true_mask: np.ndarray, true_depth: np.ndarray | None, true_rgb: np.ndarray,
-               opacity_threshold: float, visible: np.ndarray | None = None) -> ViewScores:
+               opacity_threshold: float, visible: np.ndarray | None = None, left_out: np.ndarray | None = None) -> ViewScores:
     """The parts of every metric in one view (summed over views by :func:`pooled_metrics`).
     ``visible``: where the image shows the object (its colour truth); PSNR is taken over
     ``true_mask & visible``, since where another object hides it the image holds that object's
-    colour. None: all of ``true_mask``."""
+    colour. None: all of ``true_mask``. ``left_out``: pixels no metric counts (None: none)."""
     rendered = view.opacity > opacity_threshold
+    if left_out is not None:
+        rendered, true_mask = rendered & ~left_out, true_mask & ~left_out
     both = rendered & true_mask
     depth_pixels = both & (true_depth > 0) if true_depth is not None else np.zeros_like(both)
     abs_error = metrics.depth_abs_error(view.depth_z, true_depth, depth_pixels) if true_depth is not None else 0.0
@@ -149,9 +154,11 @@ def pooled_metrics(scores: list[ViewScores]) -> dict[str, float]:
     }
 
 
-def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.ndarray, opacity_threshold: float) -> None:
+def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.ndarray, opacity_threshold: float,
+                   left_out: np.ndarray | None = None) -> None:
     """Colour, depth (near bright), and the silhouette over the truth: white where both say
-    object, red where only the NeRF does, blue where only the truth does (the paper's Fig. 1)."""
+    object, red where only the NeRF does, blue where only the truth does (the paper's Fig. 1),
+    grey where nothing is scored (``left_out``)."""
     io.write_rgb(folder / f"{name}_colour.png", np.round(view.colour * 255).astype(np.uint8))
     depth = view.depth_z
     shown = depth > 0
@@ -165,6 +172,8 @@ def write_previews(folder: Path, name: str, view: RenderedView, true_mask: np.nd
     overlay[rendered & true_mask] = (255, 255, 255)
     overlay[rendered & ~true_mask] = (230, 40, 40)
     overlay[~rendered & true_mask] = (40, 90, 230)
+    if left_out is not None:
+        overlay[left_out] = (110, 110, 110)
     io.write_rgb(folder / f"{name}_silhouette.png", overlay)
 
 
@@ -180,6 +189,18 @@ def evaluation_truth(dataset: Dataset, frame: Frame, target: SceneObject,
     if frame.depth_path is None:
         return true_mask, None
     return true_mask, io.read_depth(frame.depth_path) * dataset.depth_unit_scale_factor
+
+
+def occluded_region(dataset: Dataset, frame: Frame, target: SceneObject, c2w: np.ndarray) -> np.ndarray:
+    """The frame's masked region ``R_m`` for ``target`` (H x W bool), seen from ``c2w``: pixels of
+    another object whose box the ray meets before the target's, which may hide the target
+    (:func:`~objnerf.train.engine.rays.assign_regions`, as training builds it), in the frame's
+    true instance map."""
+    ids = io.read_instances(frame.gt_instance_path).astype(np.int64)
+    return pixel_regions(ids, np.asarray(c2w, dtype=np.float64), dataset.intrinsics, target, dataset.objects) == MASKED
+
+
+TRUTH_AMODAL, TRUTH_VISIBLE_LEFT_OUT, TRUTH_VISIBLE = "amodal", "visible, occluded left out", "visible"  # metrics.json's eval_truth
 
 
 def view_pose(cfg: DictConfig, frame: Frame, final_poses: np.ndarray, train_index: dict[str, int]) -> np.ndarray:
@@ -200,7 +221,7 @@ def evaluate_run(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
     final_poses = initial @ se3_exp(trainer.poses.twist.detach().cpu().double()).numpy()
     renders = staging / "renders"
     renders.mkdir(parents=True, exist_ok=True)
-    scores = []
+    scores, truth, masked_pixels = [], {}, 0
     train_index = {frame.name: i for i, frame in enumerate(setup.train_frames)}
     for n, frame in enumerate(tqdm(setup.eval_frames, desc="evaluate", unit="view", dynamic_ncols=True)):
         c2w = view_pose(cfg, frame, final_poses, train_index)
@@ -209,13 +230,23 @@ def evaluate_run(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict:
                            in_rounds=trainer.terminate_in_rounds)  # as the last training step decided
         true_mask, true_depth = evaluation_truth(setup.dataset, frame, setup.target, cfg.eval.amodal)
         visible = io.read_instances(frame.gt_instance_path) == setup.target.id
+        left_out = None
+        if cfg.eval.amodal and setup.target.id in frame.gt_amodal:
+            truth[frame.name] = TRUTH_AMODAL
+        elif cfg.eval.occluded == "leave_out":
+            left_out = occluded_region(setup.dataset, frame, setup.target, c2w)
+            truth[frame.name] = TRUTH_VISIBLE_LEFT_OUT
+            masked_pixels += int(left_out.sum())
+        else:
+            truth[frame.name] = TRUTH_VISIBLE
         scores.append(score_view(view, true_mask, true_depth, io.read_rgb(frame.image_path), cfg.eval.opacity_threshold,
-                                 visible))
+                                 visible, left_out))
         np.save(renders / f"{frame.name}_depth.npy", view.depth_z)
         np.save(renders / f"{frame.name}_opacity.npy", view.opacity)
         if n < cfg.eval.previews:
-            write_previews(renders, frame.name, view, true_mask, cfg.eval.opacity_threshold)
+            write_previews(renders, frame.name, view, true_mask, cfg.eval.opacity_threshold, left_out)
     result = pooled_metrics(scores)
+    result.update(eval_masked_pixels=masked_pixels, eval_truth=truth)
     truth = np.stack([f.gt_transform_matrix for f in setup.train_frames])
     for when, poses in (("init", initial), ("final", final_poses)):
         # raw, and after the rigid motion that best aligns them: a drift of every pose together
@@ -234,17 +265,17 @@ def evaluate_surface(cfg: DictConfig, trainer: "Trainer", staging: Path) -> dict
     """Extract the field's surface into ``staging/mesh.ply`` (``objnerf/evaluation/extract.py``) and,
     where the dataset has the object's true mesh, score it (``objnerf/evaluation/surface.py``): against the
     part of the true surface that some training view sees, by the true poses, masks and depth."""
-    from objnerf.evaluation.extract import density_level, extract_mesh
+    from objnerf.evaluation.extract import extract_mesh_as_configured
     from objnerf.evaluation.surface import surface_metrics
-    from objnerf.mesh import read_ply, write_ply
+    from objnerf.mesh import read_mesh, write_ply
 
     settings, setup = cfg.eval.mesh, trainer.setup
-    mesh = extract_mesh(trainer.field, trainer.grid, settings.resolution, density_level(settings.level_opacity, setup.step))
+    mesh = extract_mesh_as_configured(trainer.field, trainer.grid, settings, setup.step)
     write_ply(staging / "mesh.ply", mesh)
     result: dict = {"mesh_vertices": len(mesh.vertices), "mesh_faces": len(mesh.faces)}
     if setup.target.mesh_path is None:
         return result
-    result.update(surface_metrics(mesh, read_ply(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m),
+    result.update(surface_metrics(mesh, read_mesh(setup.target.mesh_path), seen_by_training_views(setup, settings.visibility_tolerance_m),
                                   settings.samples, cfg.seed, FSCORE_THRESHOLDS_M))
     return result
 

@@ -5,7 +5,9 @@ The sources are the hash encoding (``csrc/hashgrid.cpp``; its backward can take 
 step, ``csrc/adam.h``), the ray marcher (``csrc/marching.cpp``), the field's MLPs on AMX tiles
 (``csrc/mlp.cpp``) or in float32 with AVX-512 or AVX2 (``csrc/mlp_f32.cpp``), early termination's
 density pass in rounds (``csrc/termination.cpp``), volume compositing (``csrc/compositing.cpp``)
-and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``). They are compiled once
+and the surface metrics' point-to-mesh distance (``csrc/distance.cpp``); beside them, the probes
+of the machine's FMA peak and copy bandwidth that the bench measures against (``csrc/probes.h``).
+They are compiled once
 with ``torch.utils.cpp_extension`` and cached in ``build/torch_extensions/KEY`` of a source
 checkout (else ``~/.cache/objnerf/torch_extensions/KEY``; ``OBJNERF_BUILD_DIR`` moves it).
 ``make`` builds them at install time (``python -m objnerf.kernels``); a missing build is compiled
@@ -37,8 +39,8 @@ from pathlib import Path
 import torch
 
 CSRC = Path(__file__).resolve().parent / "csrc"
-SOURCES = [CSRC / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "compositing.cpp", "subnormals.cpp", "module.cpp")]
-HEADERS = [CSRC / name for name in ("mlp_common.h", "packed.h", "adam.h")]  # in the build key, not compiled alone
+SOURCES = [CSRC / name for name in ("hashgrid.cpp", "marching.cpp", "distance.cpp", "mlp.cpp", "mlp_f32.cpp", "termination.cpp", "compositing.cpp", "subnormals.cpp", "probes.cpp", "module.cpp")]
+HEADERS = [CSRC / name for name in ("mlp_common.h", "packed.h", "adam.h", "probes.h")]  # in the build key, not compiled alone
 
 
 def default_build_root() -> Path:

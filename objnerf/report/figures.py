@@ -214,7 +214,7 @@ def run_panels(results: Path, run_dir: str) -> tuple[str, list[np.ndarray]] | No
     """The colour render, silhouette and mesh of a run's first previewed view, cropped alike."""
     from objnerf import io
     from objnerf.dataset import load_dataset
-    from objnerf.mesh import read_ply
+    from objnerf.mesh import read_mesh
 
     run = results / run_dir
     previews = sorted((run / "renders").glob("*_silhouette.png"))
@@ -225,7 +225,7 @@ def run_panels(results: Path, run_dir: str) -> tuple[str, list[np.ndarray]] | No
     dataset = load_dataset(metrics["config"]["data"], check_files=False)
     frame = next(f for f in dataset.frames if f.name == name)
     silhouette = io.read_rgb(previews[0])
-    mesh = mesh_preview(read_ply(run / "mesh.ply"), frame.gt_transform_matrix, dataset.intrinsics)
+    mesh = mesh_preview(read_mesh(run / "mesh.ply"), frame.gt_transform_matrix, dataset.intrinsics)
     window = around(silhouette)
     return name, [io.read_rgb(run / "renders" / f"{name}_colour.png")[window], silhouette[window], mesh[window]]
 

@@ -47,7 +47,7 @@ METRICS = ["depth_mae_cm", "iou", "psnr", "n_eval_views", "train_seconds", "step
            "depth_mae_cm_unnormalised", "mean_samples_per_step", "mean_rays_per_step",
            "pose_rot_err_deg_init", "pose_rot_err_deg_final", "pose_trans_err_cm_init", "pose_trans_err_cm_final",
            "pose_rot_err_deg_final_aligned", "pose_trans_err_cm_final_aligned",
-           "accuracy_cm", "completeness_cm", "chamfer_cm", "fscore_5mm", "fscore_1cm"]
+           "accuracy_cm", "completeness_cm", "chamfer_cm", "fscore_5mm", "fscore_1cm", "eval_masked_pixels"]
 
 
 COMPUTE_KEYS = ("device", "kernels", "mlp_dtype", "threads", "torch", "cpu")  # metrics.json's "compute"
@@ -162,9 +162,21 @@ def surface_table(frame: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def occluded_line(frame: pd.DataFrame) -> str:
+    """One line on the pixels no metric scored: another object in front, in frames without amodal
+    truth (``eval_masked_pixels``; ``eval.occluded``)."""
+    if "eval_masked_pixels" not in frame or frame.eval_masked_pixels.isna().all():
+        return "These runs predate `eval_masked_pixels`: whether occluded pixels were scored is not recorded."
+    pixels = frame.eval_masked_pixels.fillna(0)
+    if pixels.sum() == 0:
+        return "No pixel was left out: every held-out frame had amodal truth or no object in front."
+    return (f"Occluded pixels (another object in front, in frames without amodal truth) are not scored: "
+            f"{int(pixels.sum())} pixels left out over {int((pixels > 0).sum())} of {len(frame)} runs.")
+
+
 def write_report(profile: str, results: Path, allow_mixed: bool = False) -> None:
     frame = pd.read_csv(results / "metrics.csv")
-    made_from = provenance(frame, allow_mixed)
+    made_from = provenance(frame, allow_mixed) + "\n" + occluded_line(frame)
     report = results / "report"
     with io.StagedDir(report, marker="table2.md") as staging:
         md, tex = table2(frame)

@@ -17,7 +17,7 @@ from objnerf.dataset import load_dataset
 from objnerf.errors import ObjnerfError
 from objnerf.report.figures import around
 
-COLUMNS = ["object", "iou", "depth_mae_cm", "psnr", "n_eval_views", "steps", "train_seconds", "mesh_faces"]
+COLUMNS = ["object", "iou", "depth_mae_cm", "psnr", "n_eval_views", "eval_masked_pixels", "steps", "train_seconds", "mesh_faces"]
 VIEWS = 3
 
 
@@ -43,10 +43,19 @@ def panel(dataset, runs: dict[str, Path], path: Path) -> None:
             ax.imshow(image)
             ax.set_title(title, fontsize=8)
             ax.axis("off")
-    fig.suptitle("Held-out frames (silhouette: white both, red NeRF only, blue mask only)", fontsize=9)
+    fig.suptitle("Held-out frames (silhouette: white both, red NeRF only, blue mask only, grey not scored)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def occluded_sentence(table: pd.DataFrame) -> str:
+    pixels = pd.to_numeric(table["eval_masked_pixels"], errors="coerce").fillna(0)
+    if pixels.sum() == 0:
+        return "No held-out pixel was left out: no object stands in front of another there."
+    counts = ", ".join(f"{row.object} {int(p)}" for row, p in zip(table.itertuples(), pixels))
+    return (f"Pixels where another object stands in front are not scored (the capture cannot say what is "
+            f"behind them; `eval.occluded=score` counts them): {counts} pixels.")
 
 
 def user_report(folder: Path) -> Path:
@@ -73,7 +82,7 @@ def user_report(folder: Path) -> Path:
                  "Metrics are on the held-out frames, against the masks and depth the capture came with "
                  "(they are the only truth here): IoU in %, depth MAE in cm"
                  + ("" if ingest["depth"] else " (none: the capture has no depth)") + ".",
-                 "Trained with " + ("the paper's method (`train=paper`: no term of ours)." if metrics.get("method") == "paper"
+                 occluded_sentence(table), "Trained with " + ("the paper's method (`train=paper`: no term of ours)." if metrics.get("method") == "paper"
                                     else "our default training (method `ours`; `--config train_overrides=train=paper` "
                                          "trains the paper's method instead)."), "",
                  shown.to_markdown(index=False), "", "![held-out frames](panel.png)", ""]

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from objnerf import io, provenance
 from objnerf.cli import stage_main
 from objnerf.config import flatten, plain
-from objnerf.errors import ConfigError
+from objnerf.errors import ConfigError, ObjnerfError
 from objnerf.evaluation.run import evaluate_run, evaluate_surface
 from objnerf.train.engine.trainer import Trainer, fingerprint, prepare, save_checkpoint
 from objnerf.train.field.nerf import KERNELS
@@ -95,6 +95,12 @@ def check_config(cfg: DictConfig) -> None:
     m = cfg.eval.mesh
     if m.resolution < 2 or m.samples < 1 or not 0 < m.level_opacity < 1 or m.visibility_tolerance_m <= 0:
         raise ConfigError("eval.mesh", "need resolution >= 2, samples >= 1, 0 < level_opacity < 1, visibility_tolerance_m > 0")
+    if not 0 < m.closing_opacity < m.level_opacity:
+        raise ConfigError("eval.mesh.closing_opacity", f"must be in (0, level_opacity={m.level_opacity}), got {m.closing_opacity}")
+    if m.skirt_steps < 0:
+        raise ConfigError("eval.mesh.skirt_steps", f"must be at least 0, got {m.skirt_steps}")
+    if m.max_faces is not None and m.max_faces < 4:
+        raise ConfigError("eval.mesh.max_faces", f"must be null (every face) or at least 4, got {m.max_faces}")
     if t.rays_per_step > t.max_rays_per_step:
         raise ConfigError("train.rays_per_step", f"{t.rays_per_step} is above train.max_rays_per_step ({t.max_rays_per_step})")
     if t.n_views is not None and t.n_views < 1:
@@ -117,6 +123,8 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError("eval.opacity_threshold", f"must be in (0, 1), got {cfg.eval.opacity_threshold}")
     if cfg.eval.split not in ("test", "train"):
         raise ConfigError("eval.split", f"must be test or train, got {cfg.eval.split!r}")
+    if cfg.eval.occluded not in ("leave_out", "score"):
+        raise ConfigError("eval.occluded", f"must be leave_out or score, got {cfg.eval.occluded!r}")
     if cfg.eval.test_poses not in ("estimated", "ground_truth"):
         raise ConfigError("eval.test_poses", f"must be estimated or ground_truth, got {cfg.eval.test_poses!r}")
     grid = t.field
@@ -157,28 +165,55 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
         if trainer.step_index % cfg.train.checkpoint_every == 0 and trainer.step_index < total:
             save_checkpoint(checkpoint, trainer, key)
     bar.close()
+    try:
+        write_run(cfg, trainer, out_dir)
+    except BaseException:
+        # a finished training is never lost to its evaluation: the rerun resumes here
+        save_checkpoint(checkpoint, trainer, key)
+        print(f"{out_dir.name}: evaluation failed; the trained field is kept in {checkpoint.name}", file=sys.stderr)
+        raise
+    checkpoint.unlink(missing_ok=True)
+    return out_dir
+
+
+def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path) -> None:
+    """Evaluate the trained field into ``out_dir`` (staged: all of it or nothing). A part of the
+    evaluation whose input is bad (:class:`ObjnerfError`: an unreadable true mesh, say) is named
+    in ``metrics.json``'s ``not_computed`` and the rest is still written."""
+    setup = trainer.setup
+    not_computed: dict[str, str] = {}
+
+    def part(name: str, evaluate) -> dict:
+        try:
+            return evaluate()
+        except ObjnerfError as error:
+            not_computed[name] = str(error)
+            print(f"warning: {out_dir.name}: {name} not computed: {error}", file=sys.stderr)
+            return {}
+
     with io.StagedDir(out_dir, marker="metrics.json") as staging:
-        metrics = evaluate_run(cfg, trainer, staging.path)
-        metrics.update(evaluate_surface(cfg, trainer, staging.path))
+        metrics = part("image_metrics", lambda: evaluate_run(cfg, trainer, staging.path))
+        metrics.update(part("surface_metrics", lambda: evaluate_surface(cfg, trainer, staging.path)))
         metrics = {
             "object": setup.target.name, **metrics, "n_eval_views": len(setup.eval_frames), "eval_split": cfg.eval.split,
             "train_seconds": trainer.train_seconds, "steps": trainer.step_index,
             "samples_per_second": trainer.samples_seen / max(trainer.train_seconds, 1e-9),
             "mean_samples_per_step": trainer.samples_seen / max(trainer.step_index, 1),
             "mean_rays_per_step": trainer.rays_seen / max(trainer.step_index, 1),
-            "device": str(device), "compute": trainer.compute, "git_commit": provenance.git_commit(),
-            "method": method_of(cfg.train), "ray_counts": setup.pool.counts, "config": flatten(plain(cfg)),
+            "device": str(trainer.device), "compute": trainer.compute, "git_commit": provenance.git_commit(),
+            "method": method_of(cfg.train), "ray_counts": setup.pool.counts, "not_computed": not_computed,
+            "config": flatten(plain(cfg)),
         }
         io.write_json(staging.path / "metrics.json", metrics)
         (staging.path / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    checkpoint.unlink(missing_ok=True)
-    return out_dir
 
 
 @stage_main("train")
 def main(cfg: DictConfig) -> None:
     out = train_and_evaluate(cfg)
     metrics = io.read_json(out / "metrics.json")
-    print(f"wrote {out}: depth MAE {metrics['depth_mae_cm']:.3f} cm, IoU {metrics['iou']:.4f}, "
-          f"PSNR {metrics['psnr']:.2f} dB, {metrics['samples_per_second']:.3g} samples/s")
+    value = lambda key: metrics.get(key, float("nan"))
+    print(f"wrote {out}: depth MAE {value('depth_mae_cm'):.3f} cm, IoU {value('iou'):.4f}, "
+          f"PSNR {value('psnr'):.2f} dB, {metrics['samples_per_second']:.3g} samples/s"
+          + (f"; not computed: {', '.join(metrics['not_computed'])}" if metrics.get("not_computed") else ""))
 

@@ -7,6 +7,7 @@ from snakemake.exceptions import WorkflowError
 from snakemake.utils import validate
 
 from objnerf import workflow as study
+from objnerf.job_resources import job_resources, load as load_resources
 from objnerf.dataset import load_dataset
 
 PYTHON = sys.executable
@@ -14,7 +15,22 @@ validate(config, "../schemas/config.schema.yaml")  # unknown keys fail here, wit
 PROFILE, EXPERIMENTS = study.load_profile(config["profile"])
 RESULTS = Path(config["results"])
 RUNS = study.all_runs(EXPERIMENTS)
-study.check_stage_configs(PROFILE, EXPERIMENTS)  # each stage's config composed now: a typo fails before any job
+RESOURCES = load_resources(Path(workflow.basedir) / config["resources"])  # relative to the repository
+if workflow.is_main_process:  # not again in each job's own Snakemake on a cluster node
+    study.check_stage_configs(PROFILE, EXPERIMENTS)  # each stage's config composed now: a typo fails before any job
+
+
+def measured(rule_name):
+    """The cluster resources of the rule's jobs in this profile, from its measured benchmark files
+    (objnerf/conf/resources.yaml): mem_mb grows with each retry (attempt 2 asks twice as much)."""
+    job = job_resources(config["profile"], rule_name, RESOURCES)
+    return {"mem_mb": lambda wildcards, attempt: job.mem_mb * attempt, "runtime": job.runtime,
+            "cpus_per_task": job.cpus_per_task}
+
+
+def measured_threads(rule_name):
+    """The threads the rule's jobs were measured with (their cpus_per_task); capped to --cores locally."""
+    return job_resources(config["profile"], rule_name, RESOURCES).cpus_per_task
 
 
 def run_dirs(experiment=None):

@@ -13,10 +13,9 @@ rule poses:
     params:
         python=PYTHON,
         args=lambda wc, threads: quoted(study.poses_args(wc.poses, threads)),
-    threads: 8  # structure-from-motion uses them; capped to --cores locally
+    threads: measured_threads("poses")
     resources:
-        mem_mb=4000,
-        runtime=30,
+        **measured("poses"),
     conda:
         "../envs/objnerf.yaml"
     shell:
@@ -35,10 +34,9 @@ rule masks:
     params:
         python=PYTHON,
         args=lambda wc: quoted(study.masks_args(wc.masks)),
-    threads: 1
+    threads: measured_threads("masks")
     resources:
-        mem_mb=2000,
-        runtime=30,
+        **measured("masks"),
     conda:
         "../envs/objnerf.yaml"
     shell:

@@ -10,10 +10,9 @@ rule render:
     params:
         python=PYTHON,
         args=lambda wc: quoted(study.render_args(wc.scene, PROFILE, EXPERIMENTS)),
-    threads: 8  # capped to --cores when run locally
+    threads: measured_threads("render")
     resources:
-        mem_mb=4000,
-        runtime=120,
+        **measured("render"),
     conda:
         "../envs/objnerf.yaml"
     shell:

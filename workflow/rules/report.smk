@@ -13,6 +13,9 @@ rule aggregate:
         python=PYTHON,
         study=config["profile"],
         results=RESULTS,
+    threads: measured_threads("aggregate")
+    resources:
+        **measured("aggregate"),
     conda:
         "../envs/objnerf.yaml"
     shell:
@@ -46,6 +49,9 @@ rule report:
         study=config["profile"],
         results=RESULTS,
         allow_mixed=config["allow_mixed"],
+    threads: measured_threads("report")
+    resources:
+        **measured("report"),
     conda:
         "../envs/objnerf.yaml"
     shell:

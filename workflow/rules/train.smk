@@ -12,11 +12,9 @@ rule train:
     params:
         python=PYTHON,
         args=lambda wc, threads: quoted(study.train_args(wc.split, wc.run, PROFILE, threads)),
-    threads: 1  # torch and the fused kernels use exactly this many
+    threads: measured_threads("train")
     resources:
-        mem_mb=6000,
-        runtime=240,
-        gpu=1,
+        **measured("train"),
     conda:
         "../envs/objnerf.yaml"
     shell:

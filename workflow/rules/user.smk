@@ -13,6 +13,9 @@ checkpoint ingest_user_scene:
     params:
         python=PYTHON,
         args=lambda wc: quoted(study.ingest_args(user_scene())),
+    threads: measured_threads("ingest_user_scene")
+    resources:
+        **measured("ingest_user_scene"),
     conda:
         "../envs/objnerf.yaml"
     shell:
@@ -31,10 +34,9 @@ rule train_user_object:
     params:
         python=PYTHON,
         args=lambda wc, threads: quoted(study.user_train_args(user_scene(), ingested_has_depth(wc.name), threads)),
-    threads: 1
+    threads: measured_threads("train_user_object")
     resources:
-        mem_mb=6000,
-        runtime=240,
+        **measured("train_user_object"),
     conda:
         "../envs/objnerf.yaml"
     shell:
@@ -53,6 +55,9 @@ rule report_user_scene:
     params:
         python=PYTHON,
         folder=lambda wc: RESULTS / "user" / wc.name,
+    threads: measured_threads("report_user_scene")
+    resources:
+        **measured("report_user_scene"),
     conda:
         "../envs/objnerf.yaml"
     shell:

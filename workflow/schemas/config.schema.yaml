@@ -14,6 +14,10 @@ properties:
     type: string
     description: the results folder
     default: results
+  resources:
+    type: string
+    description: the measured resources of each profile's jobs (mem_mb, runtime, cpus_per_task; objnerf/job_resources.py), a path relative to the repository or absolute
+    default: objnerf/conf/resources.yaml
   allow_mixed:
     type: boolean
     description: let the report pool runs of different commits or compute records (else it refuses)
@@ -21,13 +25,20 @@ properties:
   # a user's own capture (target user_scene; docs/ingest.md)
   scene:
     type: string
-    description: the capture folder (COLMAP images/ + sparse/0, or nerfstudio transforms.json)
+    description: the capture folder (COLMAP images/ + sparse/0, nerfstudio or Instant-NGP transforms.json, or NeRF's Blender layout)
   format:
     type: string
-    enum: [colmap, nerfstudio]
+    enum: [colmap, nerfstudio, blender]
   instances:
     type: string
-    description: folder of instance-id PNGs named like the images
+    description: folder of instance-id PNGs named like the images, or alpha (the images' alpha channel is one object's mask)
+  background:
+    type: string
+    description: 'instances=alpha: the colour under transparent pixels, "R,G,B" in 0..1 (default 0,0,0) or random'
+  drop_missing:
+    type: boolean
+    description: drop the frames whose image, mask or depth file is missing (listed in the ingest's report.json)
+    default: false
   depths:
     type: string
     description: folder of depth images named like the images (needs depth_scale)
@@ -36,7 +47,7 @@ properties:
     description: metres per depth-file unit (0.001 for millimetre PNGs)
   objects:
     type: string
-    description: 'JSON naming the instance ids, {"1": "ball", ...}'
+    description: 'JSON naming the instance ids, {"1": "ball", ...}, each with a box where wanted: {"1": {"name": "ball", "aabb": [[x0, y0, z0], [x1, y1, z1]]}}'
   name:
     type: string
     description: the scene's folder under results/user/ (default the capture folder's name)

@@ -42,7 +42,15 @@ std::vector<torch::Tensor> mlp_backward_f32(torch::Tensor x, std::vector<torch::
                                             bool want_input_grad, std::string kernel, std::vector<torch::Tensor> kept,
                                             int64_t input_grad_columns);
 
+std::vector<double> fma_peak(int64_t threads, int64_t iterations);
+double copy_bandwidth(int64_t bytes, int64_t threads, int64_t repeats);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("fma_peak", &fma_peak,
+        "[lanes, one thread's vector FMAs/s, the sum over `threads` at once], from thread CPU time (probes.h)",
+        py::arg("threads"), py::arg("iterations"));
+  m.def("copy_bandwidth", &copy_bandwidth, "bytes moved a second copying `bytes` in `threads` parts (best of `repeats`)",
+        py::arg("bytes"), py::arg("threads"), py::arg("repeats"));
   m.def("forward", &hashgrid_forward, "hash grid encoding forward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
         py::arg("points"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("vectorised") = true);
   m.def("backward", &hashgrid_backward, "hash grid encoding backward (CPU, OpenMP; AVX-512 or AVX2 where it applies unless vectorised=False)",
