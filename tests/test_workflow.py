@@ -47,7 +47,7 @@ def test_experiments_expand_from_conf_only():
     for name in ("baseline", "instance_noise", "constrained"):  # Table II, Figs. 7 and 8 under both methods
         assert {r.method for r in runs if r.experiment == name} == {"paper", "ours"}, name
     robust = [r for r in runs if r.experiment == "mask_robust"]
-    assert len(robust) == 4 * 4 * 2 * 2 and sum(r.robust for r in robust) == 32  # objects x IoU x depth x mode
+    assert len(robust) == 4 * 3 * 2 * 2 and sum(r.robust for r in robust) == 24  # objects x IoU x depth x mode
     assert {r.run_dir for r in robust if not r.robust and r.masks != "ideal"} <= {r.run_dir for r in runs if r.experiment == "instance_noise"}
     assert all(("_robust_" in r.run_dir) == r.robust and r.run_dir.endswith(f"_{r.method}") for r in runs)
     assert sum(r.robust for r in runs if r.experiment == "constrained") == 4 * 2 * 2 * 2  # Table II's rows again, mask-robust

@@ -1,6 +1,8 @@
 # The full local study (`snakemake --cores all reproduce_all --config profile=study`): every
-# experiment, the mask-robust one included, all four objects, every swept axis with at least
-# three values, every Table II cell (and its mask-robust twin), at 320x240, for a 2-core machine.
+# experiment, the mask-robust one included, all four objects, both methods where the paper has the
+# experiment (Table II, Figs. 7 and 8), at 320x240, sized to run alone on a 2-core machine in about
+# 1.5 hours. Left out to fit that: 50 and 200 views in Fig. 7 (10, 25, 100 remain), mask IoUs 0.9 and
+# 0.8 in Fig. 8 (1.0, 0.85, 0.7 remain); profile=paper has them all, with the paper's sizes.
 # Sizes by measurement (docs/workflow.md, "Choosing the profiles' sizes"): the small field at 1200
 # steps of 1024 rays is past the knee of the quality-against-time curve (benchmarks/step_budget.py).
 name: study
@@ -30,13 +32,13 @@ eval:
   mesh: {resolution: 160, samples: 30000}
 experiments:
   baseline:
-    axes: {n_views: [10, 25, 50, 100], depth: [true, false], radius: [0.6, 1.1]}
+    axes: {n_views: [10, 25, 100], depth: [true, false], radius: [0.6, 1.1]}
   instance_noise:
-    axes: {target_iou: [1.0, 0.9, 0.8, 0.7], n_views: [25, 100], depth: [true, false], radius: [0.6]}
+    axes: {target_iou: [1.0, 0.85, 0.7], n_views: [25, 100], depth: [true, false], radius: [0.6]}
   pose_noise:
     axes: {sigma_t_cm: [0, 2, 4], sigma_r_deg: [0, 3, 6], n_views: [100], depth: [true, false],
            extrinsics: [false, true], radius: [0.6]}
   constrained:
     axes: {n_views: [100], depth: [true, false], robust: [false, true]}
   mask_robust:
-    axes: {target_iou: [1.0, 0.9, 0.8, 0.7], n_views: [100], depth: [true, false], radius: [0.6], robust: [false, true]}
+    axes: {target_iou: [1.0, 0.85, 0.7], n_views: [100], depth: [true, false], radius: [0.6], robust: [false, true]}
