@@ -4,7 +4,8 @@
 2) of the workflow's training job RUN of PROFILE (its overrides from ``python -m objnerf.workflow job-args``) on
 DATASET side by side, THREADS threads each (default 1, what the workflow gives a training job;
 ``snakemake --cores 2`` runs two such jobs at a time), and prints each job's wall time (process
-start, data loading, training, evaluation and mesh), its training seconds and its peak memory,
+start, data loading, training, evaluation and mesh), its training seconds, where the rest went
+(``metrics.json``'s ``phase_seconds``) and its peak memory,
 then the batch's wall time per job: a study of such jobs takes about that per job on this
 machine. For example, two paper-profile jobs, then the same job alone on two threads::
 
@@ -52,7 +53,10 @@ def main(dataset: Path, profile_name: str, run: str, jobs: int, threads: int) ->
                     other.wait()
                 sys.exit(f"job {job} failed; its log:\n" + (Path(scratch) / f"job{job}.log").read_text()[-4000:])
             metrics = json.loads((out / "metrics.json").read_text())
+            phases = ", ".join(f"{name} {seconds:.1f}" for name, seconds in metrics.get("phase_seconds", {}).items()
+                               if seconds is not None)
             print(f"job {job}: {wall:.1f} s wall, {metrics['train_seconds']:.1f} s training, "
+                  f"{wall - metrics['train_seconds']:.1f} s outside it ({phases} s), "
                   f"peak {usage.ru_maxrss / 1024:.0f} MB; depth MAE {metrics['depth_mae_cm']:.3f} cm, "
                   f"IoU {100 * metrics['iou']:.2f} %", flush=True)
         total = time.perf_counter() - started

@@ -251,6 +251,7 @@ class TrainSettings:
     occupancy_decay: float = MISSING
     occupancy_threshold: float = MISSING
     mlp_width: int = MISSING
+    density_unit: str = MISSING  # metre: sigma per metre (ours); box: per unit of the field's box (Instant-NGP's)
     checkpoint_every: int = MISSING
     device: str = MISSING  # auto | cpu | cuda
     kernels: str = MISSING  # auto | fused | reference

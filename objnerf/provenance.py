@@ -9,6 +9,7 @@ same.
 from __future__ import annotations
 
 import functools
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -19,6 +20,17 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @functools.cache
+def process_age_seconds() -> float | None:
+    """Wall seconds since this process started (Linux: ``/proc/self/stat``'s start time against
+    ``/proc/uptime``), so that a job's imports count in its overhead; None elsewhere."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22 of stat(5), seconds after boot
+        return max(float(Path("/proc/uptime").read_text().split()[0]) - started, 0.0)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def git_commit() -> str:
     """The checkout's commit, with ``-dirty`` if tracked files differ from it; ``unknown``
     outside a git checkout."""

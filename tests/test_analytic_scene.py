@@ -99,6 +99,10 @@ def test_every_object_trains(analytic_scene, tmp_path, name):
     assert metrics["accuracy_cm"] <= 0.3 and metrics["fscore_1cm"] >= 0.95, metrics
     assert metrics["mesh_faces"] <= 100_000, metrics
     assert metrics["eval_masked_pixels"] == 0 and set(metrics["eval_truth"].values()) == {"amodal"}
+    phases = metrics["phase_seconds"]  # where the job's wall time went, each phase timed
+    assert set(phases) == {"startup", "prepare", "train", "image_metrics", "surface_metrics"}, phases
+    assert all(seconds > 0 for seconds in phases.values()), phases
+    assert phases["train"] >= metrics["train_seconds"], (phases, metrics["train_seconds"])
     # the same renders scored as a capture without amodal truth would be: with the masked
     # region left out within a point of the amodal IoU; counted, the crate loses what the ball hides
     iou = {how: rescored_iou(analytic_scene, out, name, how) for how in ("amodal", "leave_out", "score")}
@@ -164,3 +168,27 @@ def test_test_views_are_rendered_at_their_estimated_pose_unless_told_not_to(anal
     np.testing.assert_array_equal(view_pose(cfg, estimated, np.zeros((0, 4, 4)), {}), moved)
     cfg.eval.test_poses = "ground_truth"
     np.testing.assert_array_equal(view_pose(cfg, estimated, np.zeros((0, 4, 4)), {}), frame.gt_transform_matrix)
+
+
+def test_the_qualitative_panels_of_a_run_without_a_surface(analytic_scene, tmp_path):
+    """A run whose field held no surface writes a mesh.ply without triangles (``mesh_faces`` 0):
+    the report draws its mesh panel black instead of failing; a run with a mesh draws it."""
+    from objnerf.mesh import TriMesh, write_ply
+    from objnerf.report.figures import run_panels
+
+    dataset = load_dataset(analytic_scene)
+    frame = dataset.split("test")[0]
+    corners = np.array([[x, y, z] for x in CRATE[:, 0] for y in CRATE[:, 1] for z in CRATE[:, 2]])
+    cube = TriMesh(corners, np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]))
+    silhouette = np.full((dataset.intrinsics.h, dataset.intrinsics.w, 3), 255, dtype=np.uint8)  # no crop
+    for faces, mesh in ((0, TriMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))), (12, cube)):
+        run = tmp_path / f"run{faces}"
+        (run / "renders").mkdir(parents=True)
+        io.write_rgb(run / "renders" / f"{frame.name}_silhouette.png", silhouette)
+        io.write_rgb(run / "renders" / f"{frame.name}_colour.png", silhouette)
+        write_ply(run / "mesh.ply", mesh)
+        io.write_json(run / "metrics.json", {"config": {"data": str(analytic_scene)}, "mesh_faces": faces})
+        name, (colour, _, mesh_panel) = run_panels(tmp_path, run.name)
+        assert name == frame.name and mesh_panel.shape == colour.shape
+        assert (mesh_panel.max() == 0) == (faces == 0), faces

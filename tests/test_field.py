@@ -364,6 +364,34 @@ def test_the_amx_mlp_on_odd_shapes_and_row_counts():
         ext.mlp_forward(torch.zeros(3, 4), [torch.zeros(4, 5, dtype=torch.bfloat16)])
 
 
+def test_the_density_unit_against_its_closed_form():
+    """Instant-NGP's unit (``density_unit=box``): the same weights give ``exp(raw) / L`` per metre,
+    ``L`` the box's mean side, against ours (per metre: ``exp(raw)``), in the one-pass density,
+    the no-grad density pass and its gradient (``d sigma / d raw = sigma``, the same for both)."""
+    from objnerf.train.field.nerf import ObjectField
+
+    box = torch.tensor([[-0.1, -0.2, 0.0], [0.3, 0.2, 0.05]])
+    side = float((box[1] - box[0]).double().mean())  # (0.4 + 0.4 + 0.05) / 3 m
+    config = HashGridConfig(levels=4, log2_table_size=10, base_resolution=4, finest_resolution=64)
+    torch.manual_seed(0)
+    metre = ObjectField(box, config, kernels="reference", density_unit="metre")
+    unit = ObjectField(box, config, kernels="reference", density_unit="box")
+    unit.load_state_dict(metre.state_dict())
+    with torch.no_grad():
+        metre.encoding.tables.uniform_(-1, 1)
+        unit.encoding.tables.copy_(metre.encoding.tables)
+    points = box[0] + torch.rand(300, 3) * (box[1] - box[0])
+    sigma_metre, sigma_unit = metre.density(points), unit.density(points)
+    assert torch.allclose(sigma_unit.double(), sigma_metre.double() / side, rtol=1e-5)
+    assert torch.allclose(unit.density_pass(points)[0], sigma_unit.detach(), rtol=1e-6)
+    sigma_unit.sum().backward()
+    sigma_metre.sum().backward()
+    grad_unit, grad_metre = unit.density_net.weights()[-1].grad[0], metre.density_net.weights()[-1].grad[0]
+    assert torch.allclose(grad_unit.double(), grad_metre.double() / side, rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="density_unit"):
+        ObjectField(box, config, kernels="reference", density_unit="furlong")
+
+
 def test_reusing_the_density_pass_changes_nothing():
     """The training pass takes the kept samples' encoding and density-MLP activations from the
     no-grad early-termination pass (fused path): outputs and every gradient must be those of

@@ -135,7 +135,8 @@ def test_the_fused_marcher_checks_its_inputs():
         ext.march(torch.zeros(4, 2), rays, t, t + 1, good["offsets"], 0.1, 8, good["occupied"], torch.zeros(2, 3), 2)
 
 
-def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
+@pytest.mark.parametrize("density_unit", ["metre", "box"])
+def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps(density_unit: str):
     """``termination.terminate_early_in_rounds`` (the density pass a ray at a time in rounds, in C++)
     against the one pass over every marched sample: the same kept samples, encodings and density
     outputs, bit for bit, while evaluating fewer samples; on rays short enough that nothing is
@@ -147,7 +148,10 @@ def test_early_termination_in_rounds_keeps_what_the_one_pass_keeps():
 
     torch.manual_seed(0)
     config = HashGridConfig(levels=6, log2_table_size=14, base_resolution=4, finest_resolution=200)
-    field = ObjectField(torch.tensor([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]]), config, kernels="fused")
+    # box: a 1.5 m box, so that sigma = exp(raw) / 1.5 (raw + ln(2/3)) and the offset's add runs
+    box = [[-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]] if density_unit == "metre" else [[-0.75, -0.75, -0.6], [0.75, 0.75, 0.9]]
+    field = ObjectField(torch.tensor(box), config, kernels="fused", density_unit=density_unit)
+    assert field.raw_density_offset == pytest.approx(0.0 if density_unit == "metre" else -0.405465, abs=1e-6)
     if not field.rounds_here(torch.zeros(1)):  # no fused MLP here (neither AVX-512 nor AVX2): the one pass is the only path
         assert field.density_net.fused_kernel(torch.zeros(1)) is None
         pytest.skip("no fused float32 MLP builds on this CPU (it needs AVX2 and FMA): the rounds cannot run here")

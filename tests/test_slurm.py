@@ -8,6 +8,7 @@ too little memory, so that SLURM kills it and the retry asks for more."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -29,7 +30,7 @@ CLUSTER = REPO / "workflow" / "slurm" / "local-cluster.sh"
 LOCAL = ["--profile", "workflow/profiles/slurm", "--slurm-status-command", "squeue", "--jobs", "2", "--latency-wait", "5",
          "--slurm-init-seconds-before-status-checks", "1", "--default-resources", "slurm_account=none"]
 # what may differ between two runs of the same job: when and where it ran
-NOT_COMPARED = {"train_seconds", "samples_per_second", "git_commit", "compute", "device", "config"}
+NOT_COMPARED = {"train_seconds", "samples_per_second", "phase_seconds", "git_commit", "compute", "device", "config"}
 
 
 def responding() -> bool:
@@ -63,7 +64,9 @@ def one_run() -> str:
 
 def metrics_of(results: Path, run: str) -> dict:
     metrics = json.loads((results / run / "metrics.json").read_text())
-    return {key: value for key, value in metrics.items() if key not in NOT_COMPARED}
+    # NaN (no depth where the tiny field holds no surface) is never equal to itself: compare it by name
+    return {key: "nan" if isinstance(value, float) and math.isnan(value) else value
+            for key, value in metrics.items() if key not in NOT_COMPARED}
 
 
 def running_train_job(timeout: float) -> str:

@@ -265,6 +265,7 @@ BAD_TRAINING_INPUT = [("object=teapot", "object"), ("train.steps=0", "train.step
                       ("train.surface_colour_weight=-1", "train.surface_colour_weight"),
                       ("train.positive_opacity_weight=-1", "train.positive_opacity_weight"),
                       ("train.samples_per_step=0", "train.samples_per_step"),
+                      ("train.density_unit=furlong", "train.density_unit"),
                       ("train.positive_fraction=1.5", "train.positive_fraction"),
                       ("train.rays_per_step=300000", "train.rays_per_step"),
                       ("train.lr_start_factor=0.5", "train.lr_start_factor"),

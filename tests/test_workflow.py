@@ -79,6 +79,7 @@ def test_the_paper_profile_trains_the_papers_method_only():
         train = compose("train", ["data=x", "out_dir=y", "object=cup", *args]).train
         assert train.surface_colour_weight == 0 and train.positive_opacity_weight == 0, args
         assert train.robust_masks is False and train.positive_fraction is None, args
+        assert train.rgb_loss == "huber" and train.density_unit == "box", args  # Instant-NGP's
         assert train.steps == 2000 and train.field.levels == 16 and train.field.log2_table_size == 19, args
 
 

@@ -211,7 +211,8 @@ def around(silhouette: np.ndarray, margin: float = 0.35) -> tuple[slice, slice]:
 
 
 def run_panels(results: Path, run_dir: str) -> tuple[str, list[np.ndarray]] | None:
-    """The colour render, silhouette and mesh of a run's first previewed view, cropped alike."""
+    """The colour render, silhouette and mesh of a run's first previewed view, cropped alike (the
+    mesh panel black where the run extracted no surface)."""
     from objnerf import io
     from objnerf.dataset import load_dataset
     from objnerf.mesh import read_mesh
@@ -225,7 +226,10 @@ def run_panels(results: Path, run_dir: str) -> tuple[str, list[np.ndarray]] | No
     dataset = load_dataset(metrics["config"]["data"], check_files=False)
     frame = next(f for f in dataset.frames if f.name == name)
     silhouette = io.read_rgb(previews[0])
-    mesh = mesh_preview(read_mesh(run / "mesh.ply"), frame.gt_transform_matrix, dataset.intrinsics)
+    if metrics.get("mesh_faces", 1) == 0:  # the field held no surface: its mesh.ply has no triangle to draw
+        mesh = np.zeros_like(silhouette)
+    else:
+        mesh = mesh_preview(read_mesh(run / "mesh.ply"), frame.gt_transform_matrix, dataset.intrinsics)
     window = around(silhouette)
     return name, [io.read_rgb(run / "renders" / f"{name}_colour.png")[window], silhouette[window], mesh[window]]
 

@@ -36,7 +36,7 @@ from objnerf.config import flatten, plain
 from objnerf.errors import ConfigError, ObjnerfError
 from objnerf.evaluation.run import evaluate_run, evaluate_surface
 from objnerf.train.engine.trainer import Trainer, fingerprint, prepare, save_checkpoint
-from objnerf.train.field.nerf import KERNELS
+from objnerf.train.field.nerf import DENSITY_UNITS, KERNELS
 
 
 def resolve_device(name: str) -> torch.device:
@@ -81,6 +81,8 @@ def check_config(cfg: DictConfig) -> None:
             raise ConfigError(f"train.{key}", f"must be null (off: that phase at samples_per_diagonal) or at least 1, got {t[key]}")
     if t.positive_fraction is not None and not 0 < t.positive_fraction < 1:
         raise ConfigError("train.positive_fraction", f"must be null (a uniform draw) or in (0, 1), got {t.positive_fraction}")
+    if t.density_unit not in DENSITY_UNITS:
+        raise ConfigError("train.density_unit", f"must be metre (ours) or box (Instant-NGP's), got {t.density_unit!r}")
     if t.rgb_loss not in ("norm", "huber"):
         raise ConfigError("train.rgb_loss", f"must be norm (the paper's equation) or huber (Instant-NGP's), got {t.rgb_loss!r}")
     robust = t.robust
@@ -135,6 +137,10 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def train_and_evaluate(cfg: DictConfig) -> Path:
+    # where a job's wall time goes (metrics.json "phase_seconds"): startup is the imports and the
+    # config's composition, before this call
+    phases = {"startup": provenance.process_age_seconds()}
+    clock = time.perf_counter()
     check_config(cfg)
     out_dir = Path(cfg.out_dir).absolute()
     io.check_output_dir(out_dir, "metrics.json")
@@ -144,6 +150,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
     if cfg.train.depth and any(frame.depth_path is None for frame in setup.train_frames):
         raise ConfigError("train.depth", f"{cfg.data} has no depth maps for its training frames: set train.depth=false")
     trainer = Trainer(cfg, setup, device)
+    phases["prepare"], clock = time.perf_counter() - clock, time.perf_counter()
     checkpoint = out_dir.with_name(f".{out_dir.name}.checkpoint.pt")
     key = fingerprint(cfg, trainer.compute)
     if checkpoint.exists():
@@ -165,8 +172,9 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
         if trainer.step_index % cfg.train.checkpoint_every == 0 and trainer.step_index < total:
             save_checkpoint(checkpoint, trainer, key)
     bar.close()
+    phases["train"] = time.perf_counter() - clock
     try:
-        write_run(cfg, trainer, out_dir)
+        write_run(cfg, trainer, out_dir, phases)
     except BaseException:
         # a finished training is never lost to its evaluation: the rerun resumes here
         save_checkpoint(checkpoint, trainer, key)
@@ -176,7 +184,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
     return out_dir
 
 
-def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path) -> None:
+def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path, phases: dict[str, float | None] | None = None) -> None:
     """Evaluate the trained field into ``out_dir`` (staged: all of it or nothing). A part of the
     evaluation whose input is bad (:class:`ObjnerfError`: an unreadable true mesh, say) is named
     in ``metrics.json``'s ``not_computed`` and the rest is still written."""
@@ -191,9 +199,13 @@ def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path) -> None:
             print(f"warning: {out_dir.name}: {name} not computed: {error}", file=sys.stderr)
             return {}
 
+    phases = dict(phases or {})
     with io.StagedDir(out_dir, marker="metrics.json") as staging:
+        clock = time.perf_counter()
         metrics = part("image_metrics", lambda: evaluate_run(cfg, trainer, staging.path))
+        phases["image_metrics"], clock = time.perf_counter() - clock, time.perf_counter()
         metrics.update(part("surface_metrics", lambda: evaluate_surface(cfg, trainer, staging.path)))
+        phases["surface_metrics"] = time.perf_counter() - clock
         metrics = {
             "object": setup.target.name, **metrics, "n_eval_views": len(setup.eval_frames), "eval_split": cfg.eval.split,
             "train_seconds": trainer.train_seconds, "steps": trainer.step_index,
@@ -202,7 +214,7 @@ def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path) -> None:
             "mean_rays_per_step": trainer.rays_seen / max(trainer.step_index, 1),
             "device": str(trainer.device), "compute": trainer.compute, "git_commit": provenance.git_commit(),
             "method": method_of(cfg.train), "ray_counts": setup.pool.counts, "not_computed": not_computed,
-            "config": flatten(plain(cfg)),
+            "config": flatten(plain(cfg)), "phase_seconds": phases,
         }
         io.write_json(staging.path / "metrics.json", metrics)
         (staging.path / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

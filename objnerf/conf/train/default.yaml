@@ -64,6 +64,10 @@ occupancy_refresh_unoccupied_share: 0.25
 occupancy_decay: 0.95         # Instant-NGP: each update decays a cell's density estimate by this
 occupancy_threshold: 0.01     # Instant-NGP: a cell is occupied while its opacity over one step exceeds this
 mlp_width: 64            # Instant-NGP: hidden width of the density and colour MLPs
+# the unit the raw density exp(out[0]) is in: metre (ours: sigma per metre), or box (Instant-NGP's:
+# per unit of the field's box, here the loose box's mean side; the paper's method trains dark
+# objects into a black fog without it: docs/train.md)
+density_unit: metre
 checkpoint_every: 500    # steps between checkpoints (each ~0.3 s and 200 MB at the default field)
 device: auto             # auto: cuda when available, else cpu
 # auto: the fused CPU kernels (hash encoding, marcher, compositing, float32 MLPs) where they build;

@@ -24,7 +24,8 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
                                              torch::Tensor t_ends, torch::Tensor ray_indices, torch::Tensor aabb,
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              std::vector<torch::Tensor> weights, double stop_optical,
-                                             double min_transmittance, int64_t first_round, std::string float32_kernel);
+                                             double min_transmittance, int64_t first_round, std::string float32_kernel,
+                                             double raw_density_offset);
 std::vector<torch::Tensor> composite_forward(torch::Tensor sigmas, torch::Tensor colours, torch::Tensor deltas,
                                              torch::Tensor t_mid, torch::Tensor ray_indices, int64_t n_rays);
 std::vector<torch::Tensor> composite_backward(torch::Tensor grad_colour, torch::Tensor grad_opacity, torch::Tensor grad_depth,
@@ -87,7 +88,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "[kept features, kept outputs, kept rows, evaluated]",
         py::arg("origins"), py::arg("directions"), py::arg("t_starts"), py::arg("t_ends"), py::arg("ray_indices"),
         py::arg("aabb"), py::arg("tables"), py::arg("resolutions"), py::arg("dense"), py::arg("weights"),
-        py::arg("stop_optical"), py::arg("min_transmittance"), py::arg("first_round"), py::arg("float32_kernel"));
+        py::arg("stop_optical"), py::arg("min_transmittance"), py::arg("first_round"), py::arg("float32_kernel"),
+        py::arg("raw_density_offset") = 0.0);
   m.def("composite_forward", &composite_forward,
         "volume compositing of packed samples (CPU, OpenMP): [colour, opacity, depth, final, surface colour, weights]",
         py::arg("sigmas"), py::arg("colours"), py::arg("deltas"), py::arg("t_mid"), py::arg("ray_indices"), py::arg("n_rays"));

@@ -45,7 +45,8 @@ struct Positions {
 // origins, directions: R x 3 (world metres); t_starts, t_ends: S, packed by ray (ray_indices S,
 // non-decreasing); aabb: 2 x 3, the field's box; weights: bfloat16 for the AMX MLP
 // (csrc/mlp.cpp), float32 for the fused float32 one (csrc/mlp_f32.cpp; float32_kernel names
-// which: "avx512" or "avx2"; unused for bfloat16).
+// which: "avx512" or "avx2"; unused for bfloat16). raw_density_offset: added to the MLP's raw
+// density before its exp (ObjectField.raw_density_offset: the density's unit).
 // Returns [encoded features K x E, density MLP outputs K x O, kept K (int64: the rows of the
 // marched samples kept, in order), evaluated R (int64: each ray's evaluated samples, a prefix
 // of its own)]: the keep rule, render.py's kept_rows over the evaluated samples, runs here too,
@@ -55,7 +56,8 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
                                              torch::Tensor t_ends, torch::Tensor ray_indices, torch::Tensor aabb,
                                              torch::Tensor tables, std::vector<int64_t> resolutions, std::vector<bool> dense,
                                              std::vector<torch::Tensor> weights, double stop_optical,
-                                             double min_transmittance, int64_t first_round, std::string float32_kernel) {
+                                             double min_transmittance, int64_t first_round, std::string float32_kernel,
+                                             double raw_density_offset) {
   for (const auto* rays : {&origins, &directions})
     TORCH_CHECK(rays->dim() == 2 && rays->size(1) == 3 && rays->scalar_type() == torch::kFloat32 && rays->is_contiguous(),
                 "origins and directions must be contiguous R x 3 float32");
@@ -88,6 +90,7 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
   auto evaluated = torch::zeros({n_rays}, ray_indices.options());
   int64_t* done = evaluated.data_ptr<int64_t>();
   std::vector<double> optical(n_rays, 0.0);
+  const float offset_f = static_cast<float>(raw_density_offset);
   std::vector<int64_t> alive;
   for (int64_t r = 0; r < n_rays; ++r)
     if (count[r] > 0) alive.push_back(r);
@@ -117,7 +120,7 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
       std::memcpy(feature_rows + first * encoded_width, e + offset[a] * encoded_width, take * encoded_width * sizeof(float));
       std::memcpy(output_rows + first * out_width, o + offset[a] * out_width, take * out_width * sizeof(float));
       for (int64_t j = 0; j < take; ++j)
-        optical[r] += static_cast<double>(std::exp(o[(offset[a] + j) * out_width]) * (t1[first + j] - t0[first + j]));
+        optical[r] += static_cast<double>(std::exp(o[(offset[a] + j) * out_width] + offset_f) * (t1[first + j] - t0[first + j]));
       done[r] += take;
     }
     std::vector<int64_t> next;
@@ -128,7 +131,7 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
   }
 
   // The keep rule over the evaluated samples, ray by ray in order, as kept_rows computes it on
-  // them: sigma = exp(raw) (torch's exp over the same strided column), tau = sigma delta, the
+  // them: sigma = exp(raw + offset) (torch's add and exp over the same strided column), tau = sigma delta, the
   // exclusive sum by ray from one float64 cumsum over the batch, T = exp(-that, in float32),
   // kept where T > min_transmittance.
   std::vector<int64_t> seen;  // marched rows evaluated, in order
@@ -139,7 +142,7 @@ std::vector<torch::Tensor> density_in_rounds(torch::Tensor origins, torch::Tenso
   auto raw = torch::empty({n_seen, out_width}, options);  // only its first column is read
   float* raw_rows = raw.data_ptr<float>();
   for (int64_t k = 0; k < n_seen; ++k) raw_rows[k * out_width] = output_rows[seen[k] * out_width];
-  const auto sigmas = torch::exp(raw.select(1, 0));
+  const auto sigmas = raw_density_offset == 0.0 ? torch::exp(raw.select(1, 0)) : torch::exp(raw.select(1, 0) + raw_density_offset);
   const float* sigma = sigmas.data_ptr<float>();
   auto minus_before = torch::empty({n_seen}, options);
   float* minus = minus_before.data_ptr<float>();

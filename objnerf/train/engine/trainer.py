@@ -93,7 +93,8 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         grid_cfg = HashGridConfig(**plain(cfg.train.field))
         aabb = torch.from_numpy(setup.target.aabb).float()
-        self.field = ObjectField(aabb, grid_cfg, kernels=cfg.train.kernels, hidden=cfg.train.mlp_width).to(device)
+        self.field = ObjectField(aabb, grid_cfg, kernels=cfg.train.kernels, hidden=cfg.train.mlp_width,
+                                 density_unit=cfg.train.density_unit).to(device)
         if device.type == "cpu" and self.field.fused:
             from objnerf import kernels
 

@@ -1,7 +1,9 @@
 """The object's radiance field, as in Instant-NGP: hash encoding -> density MLP -> colour MLP.
 
-- density MLP: one hidden layer of 64, 16 outputs; ``sigma = exp(out[0])`` (Instant-NGP's
-  truncated exponential), the other 15 are geometry features for the colour MLP;
+- density MLP: one hidden layer of 64, 16 outputs; ``sigma = exp(out[0] + c)`` (Instant-NGP's
+  truncated exponential), the other 15 are geometry features for the colour MLP. ``c`` sets the
+  density's unit (:func:`raw_density_offset`): 0 per metre (ours), or Instant-NGP's per unit of
+  the field's box;
 - colour MLP: the 15 features and the view direction in real spherical harmonics up to degree 3
   (16 values), two hidden layers of 64, sigmoid RGB;
 - no biases in either MLP, as in tiny-cuda-nn's fully fused MLP; with the fused kernels both
@@ -14,6 +16,7 @@ Positions are world metres; the field normalises them into the object's loose bo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -57,6 +60,31 @@ def spherical_harmonics_deg3(directions: torch.Tensor) -> torch.Tensor:
     ], dim=-1)
 
 
+DENSITY_UNITS = ("metre", "box")
+
+
+def raw_density_offset(aabb: torch.Tensor, density_unit: str) -> float:
+    """``c`` in ``sigma = exp(raw + c)``, sigma per metre, for the density's unit.
+
+    ``metre`` (ours): ``c = 0``, ``exp(raw)`` is sigma per metre. ``box`` (Instant-NGP's):
+    Instant-NGP's field lives in a unit cube and its ``exp(raw)`` is sigma per unit of that cube;
+    here the field's cube is the object's loose box, whose side is taken as its mean side ``L``
+    (metres): ``exp(raw)`` per ``L`` metres is ``exp(raw) / L`` per metre, ``c = -ln L``. The same
+    raw output then starts ``1 / L`` times as dense (docs/train.md: the unit decides whether the
+    paper's method trains a dark object or a black fog).
+
+    >>> round(raw_density_offset(torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.3, 0.1]]), "box"), 4)  # L = 0.2 m
+    1.6094
+    >>> raw_density_offset(torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.3, 0.1]]), "metre")
+    0.0
+    """
+    if density_unit == "metre":
+        return 0.0
+    if density_unit == "box":
+        return -math.log(float((aabb[1] - aabb[0]).double().mean()))
+    raise ValueError(f"unknown density_unit {density_unit!r}; allowed: {', '.join(DENSITY_UNITS)}")
+
+
 KERNELS = ("auto", "fused", "reference")
 
 
@@ -85,9 +113,11 @@ def make_encoding(config: HashGridConfig, kernels: str = "auto") -> nn.Module:
 
 
 class ObjectField(nn.Module):
-    def __init__(self, aabb: torch.Tensor, grid: HashGridConfig, kernels: str = "auto", hidden: int = 64):
+    def __init__(self, aabb: torch.Tensor, grid: HashGridConfig, kernels: str = "auto", hidden: int = 64,
+                 density_unit: str = "metre"):
         super().__init__()
         self.register_buffer("aabb", aabb.float().clone())
+        self.raw_density_offset = raw_density_offset(self.aabb, density_unit)
         self.fused = fused_kernels_here(kernels)  # rendering marches with the fused kernel too
         self.encoding = make_encoding(grid, "fused" if self.fused else "reference")
         # no biases, as in tiny-cuda-nn's fully fused MLP (also 20 % faster here: addmm copies the
@@ -135,7 +165,11 @@ class ObjectField(nn.Module):
 
     def geometry(self, positions: torch.Tensor, reuse: "DensityPass | None" = None) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.density_net(self.encode(positions, reuse), reuse=reuse.density_net if reuse is not None else None)
-        return TruncExp.apply(out[:, 0]), out[:, 1:]
+        return TruncExp.apply(self.raw_density(out)), out[:, 1:]
+
+    def raw_density(self, out: torch.Tensor) -> torch.Tensor:
+        """The density MLP's first output in the density's unit: ``out[:, 0] + c``."""
+        return out[:, 0] + self.raw_density_offset if self.raw_density_offset else out[:, 0]
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         return self.geometry(positions)[0]
@@ -147,7 +181,7 @@ class ObjectField(nn.Module):
         encoded = self.encode(positions)
         kept = self.density_net.forward_keeping(encoded)
         out = kept.output if kept is not None else self.density_net(encoded)
-        return torch.exp(out[:, 0]), DensityPass(Precomputed(encoded), kept)
+        return torch.exp(self.raw_density(out)), DensityPass(Precomputed(encoded), kept)
 
     def forward(self, positions: torch.Tensor, directions: torch.Tensor, reuse: "DensityPass | None" = None,
                 ray_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -72,7 +72,7 @@ def terminate_early_in_rounds(field: ObjectField, samples: RaySamples, origins: 
         origins.detach().float().contiguous(), directions.detach().float().contiguous(), samples.t_starts.contiguous(),
         samples.t_ends.contiguous(), samples.ray_indices.contiguous(), field.aabb, encoding.tables.detach(),
         encoding.resolutions, encoding.dense, weights, -math.log(STOP_MARGIN * min_transmittance), min_transmittance,
-        FIRST_ROUND, kernel)
+        FIRST_ROUND, kernel, field.raw_density_offset)
     density_pass = DensityPass(Precomputed(features), MLPActivations([], outputs))
     if len(kept) == len(samples.ray_indices):  # nothing dropped: skip the copies, as the one pass does
         return samples, density_pass
