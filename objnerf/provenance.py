@@ -19,7 +19,6 @@ import torch
 REPO = Path(__file__).resolve().parent.parent
 
 
-@functools.cache
 def process_age_seconds() -> float | None:
     """Wall seconds since this process started (Linux: ``/proc/self/stat``'s start time against
     ``/proc/uptime``), so that a job's imports count in its overhead; None elsewhere."""
@@ -31,6 +30,7 @@ def process_age_seconds() -> float | None:
         return None
 
 
+@functools.cache
 def git_commit() -> str:
     """The checkout's commit, with ``-dirty`` if tracked files differ from it; ``unknown``
     outside a git checkout."""
