@@ -8,6 +8,7 @@ on stderr and exit status 2 (no traceback; the stage has already removed anythin
 from __future__ import annotations
 
 import functools
+import gc
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -39,8 +40,13 @@ def stage_main(config_name: str) -> Callable[[Callable[[DictConfig], Any]], Call
                 fail(str(err))
 
         def main() -> None:
+            # the imports are done (objnerf.startup held collection off for them): their objects
+            # stay out of every later pass, and so, at the end, do the run's
+            gc.enable()
+            gc.freeze()
             schemas.register()
             hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(task)()
+            gc.freeze()
 
         return main
 

@@ -12,6 +12,7 @@ a value means, and fail with :class:`~objnerf.errors.ConfigError` naming the key
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -397,6 +398,22 @@ def register() -> None:
 def plain(cfg: DictConfig) -> dict[str, Any]:
     """A resolved config as plain containers (for JSON provenance and metrics)."""
     return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)  # type: ignore[return-value]
+
+
+def settings(cfg: DictConfig) -> SimpleNamespace:
+    """A resolved config as nested read-by-attribute namespaces, for loops that read it every
+    step: an attribute of a ``DictConfig`` costs about 9 us (validation and interpolation on each
+    read), a namespace's about 0.05.
+
+    >>> settings(OmegaConf.create({"steps": 2, "robust": {"method": "trimmed"}})).robust.method
+    'trimmed'
+    """
+    def wrap(value):
+        if isinstance(value, dict):
+            return SimpleNamespace(**{key: wrap(item) for key, item in value.items()})
+        return value
+
+    return wrap(plain(cfg))
 
 
 def flatten(config: dict, prefix: str = "") -> dict:

@@ -44,26 +44,73 @@ def merge(meshes: list[TriMesh]) -> TriMesh:
     return TriMesh(np.concatenate(vertices), np.concatenate(faces).astype(np.int64))
 
 
+def ply_header(n_vertices: int, n_faces: int) -> bytes:
+    """The header :func:`write_ply` writes."""
+    return ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {n_vertices}\nproperty float x\nproperty float y\nproperty float z\n"
+            f"element face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n").encode("ascii")
+
+
 def write_ply(path: Path, mesh: TriMesh) -> None:
     """Binary little-endian PLY with float vertices and int faces."""
     path.parent.mkdir(parents=True, exist_ok=True)
     vertices = np.ascontiguousarray(mesh.vertices, dtype="<f4")
-    faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    faces = np.empty(len(mesh.faces), dtype=PLY_FACE)
     faces["n"] = 3
     faces["idx"] = mesh.faces
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
     with open(path, "wb") as handle:
-        handle.write(header.encode("ascii"))
+        handle.write(ply_header(len(vertices), len(faces)))
         handle.write(vertices.tobytes())
         handle.write(faces.tobytes())
+
+
+PLY_FACE = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])
 
 
 def read_mesh(path: Path) -> TriMesh:
     """A triangle mesh from any file trimesh reads: PLY (ASCII or binary, either byte order, any
     element order and extra properties), OBJ, STL, OFF, glTF. Polygons come back as triangles and
-    a scene's meshes as one; a file that holds no triangle is an error."""
+    a scene's meshes as one; a file that holds no triangle is an error. A PLY laid out as
+    :func:`write_ply` writes it is read directly: importing trimesh costs a training job 0.2 to 0.5 s."""
+    mesh = read_own_ply(path)
+    if mesh is None:
+        mesh = read_with_trimesh(path)
+    if len(mesh.faces) == 0:
+        raise ObjnerfError(path, "holds no triangles")
+    if not np.isfinite(mesh.vertices).all():
+        raise ObjnerfError(path, "has vertices that are not finite")
+    if mesh.faces.min() < 0 or mesh.faces.max() >= len(mesh.vertices):
+        raise ObjnerfError(path, f"has faces whose vertex indices are not in 0 to {len(mesh.vertices) - 1}")
+    return mesh
+
+
+def read_own_ply(path: Path) -> TriMesh | None:
+    """The mesh of a PLY file exactly in :func:`write_ply`'s layout (triangles only), as trimesh
+    would read it (float64 vertices, int64 faces); None for any other file."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(512)
+            if not head.startswith(b"ply\nformat binary_little_endian 1.0\nelement vertex "):
+                return None
+            words = head.split()
+            n_vertices, n_faces = int(words[6]), int(words[18])  # the counts of write_ply's header
+            header = ply_header(n_vertices, n_faces)
+            if head[:len(header)] != header:
+                return None
+            handle.seek(len(header))
+            body = handle.read()
+    except (OSError, ValueError, IndexError):
+        return None
+    if len(body) != 12 * n_vertices + PLY_FACE.itemsize * n_faces:
+        return None  # truncated or longer: trimesh says what is wrong
+    faces = np.frombuffer(body, dtype=PLY_FACE, count=n_faces, offset=12 * n_vertices)
+    if (faces["n"] != 3).any():
+        return None  # polygons: trimesh triangulates them
+    vertices = np.frombuffer(body, dtype="<f4", count=3 * n_vertices).reshape(n_vertices, 3)
+    return TriMesh(vertices.astype(np.float64), faces["idx"].astype(np.int64))
+
+
+def read_with_trimesh(path: Path) -> TriMesh:
     import trimesh
 
     try:
@@ -73,12 +120,9 @@ def read_mesh(path: Path) -> TriMesh:
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise ObjnerfError(path, f"not a mesh trimesh can read ({reason})") from None
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise ObjnerfError(path, "holds no triangles")
-    vertices = np.asarray(loaded.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
-        raise ObjnerfError(path, "has vertices that are not finite")
-    return TriMesh(vertices, faces)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        faces = np.zeros((0, 3), dtype=np.int64)
+    return TriMesh(np.asarray(loaded.vertices, dtype=np.float64), faces)
 
 
 def point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:

@@ -5,6 +5,8 @@ newcomer cannot read in one sitting."""
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,7 @@ PACKAGE = REPO / "objnerf"
 # Lowest first. A module may import from its own floor or a lower one, never a higher one. The
 # longest matching prefix names a module's floor; stage modules and shims are the top floor.
 FLOORS = [
-    ("objnerf.errors", "objnerf.geometry", "objnerf.config", "objnerf.provenance", "objnerf.kernels"),
+    ("objnerf.startup", "objnerf.errors", "objnerf.geometry", "objnerf.config", "objnerf.provenance", "objnerf.kernels"),
     ("objnerf.io", "objnerf.mesh"),
     ("objnerf.dataset",),
     ("objnerf.evaluation.image", "objnerf.evaluation.surface", "objnerf.evaluation.poses"),
@@ -144,7 +146,8 @@ STAGES = ("render", "poses", "masks", "train", "ingest", "report")
 def test_each_stage_is_a_module_behind_a_thin_shim(stage: str):
     shim = (PACKAGE / stage / "__main__.py").read_text()
     code = [line for line in shim.splitlines() if line.strip() and not line.lstrip().startswith(("#", '"""'))]
-    assert code == [f"from objnerf.{stage}.stage import main", 'if __name__ == "__main__":', "    main()"], shim
+    assert code == ["import objnerf.startup  # noqa: F401  (first: see its docstring)", f"from objnerf.{stage}.stage import main",
+                    'if __name__ == "__main__":', "    main()"], shim
     assert (PACKAGE / stage / "stage.py").is_file()
 
 
@@ -161,3 +164,15 @@ def test_the_configs_and_kernel_sources_are_package_data():
 
     assert CONF_DIR.parent == PACKAGE and (CONF_DIR / "train.yaml").is_file()
     assert all(path.is_file() and path.parent == PACKAGE / "kernels" / "csrc" for path in kernels.SOURCES + kernels.HEADERS)
+
+
+def test_a_stage_collects_garbage_again_once_its_imports_are_done(tmp_path: Path):
+    """objnerf.startup holds the collector off for the imports only: the stage itself runs with it
+    on, the imports' objects frozen out of its passes."""
+    code = ("import objnerf.startup\nimport gc, sys\nassert not gc.isenabled()\n"
+            "from objnerf.cli import stage_main\n"
+            "@stage_main('report')\ndef main(cfg):\n    print('collecting', gc.isenabled(), gc.get_freeze_count() > 10000)\n"
+            f"sys.argv = ['report', 'hydra.run.dir={tmp_path}']\nmain()\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "collecting True True" in done.stdout

@@ -4,6 +4,8 @@ a training that an evaluation input cannot take away."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,7 +18,7 @@ from objnerf import io
 from objnerf.cli import compose
 from objnerf.dataset import load_dataset
 from objnerf.errors import DatasetError, ObjnerfError
-from objnerf.mesh import read_mesh
+from objnerf.mesh import read_mesh, read_own_ply, read_with_trimesh, write_ply
 from tests.analytic_scene import SceneSpec, true_mesh, write_analytic_scene
 from tests.conftest import run_stage
 
@@ -106,6 +108,51 @@ def test_unreadable_meshes_are_one_line_errors(tmp_path):
         with pytest.raises(ObjnerfError) as caught:
             read_mesh(tmp_path / name)
         assert "\n" not in str(caught.value) and name in str(caught.value)
+
+
+def test_the_projects_own_ply_reads_directly_as_trimesh_reads_it(ball, tmp_path):
+    rng = np.random.default_rng(0)
+    for name, mesh in (("ball", ball), ("random", type(ball)(rng.normal(size=(50, 3)), rng.integers(0, 50, size=(80, 3))))):
+        path = tmp_path / f"{name}.ply"
+        write_ply(path, mesh)
+        direct, reference = read_own_ply(path), read_with_trimesh(path)
+        assert direct is not None, name
+        for got, want in ((direct.vertices, reference.vertices), (direct.faces, reference.faces)):
+            assert got.dtype == want.dtype and np.array_equal(got, want), name
+        assert np.array_equal(read_mesh(path).faces, reference.faces)
+
+
+def test_only_the_own_layout_is_read_directly(ball, tmp_path):
+    write_ply(tmp_path / "own.ply", ball)
+    own = (tmp_path / "own.ply").read_bytes()
+    (tmp_path / "truncated.ply").write_bytes(own[:-5])
+    (tmp_path / "ascii.ply").write_text(ply_text(ball.vertices, ball.faces))
+    (tmp_path / "big_endian.ply").write_bytes(big_endian_ply(ball.vertices, ball.faces))
+    for name in ("truncated.ply", "ascii.ply", "big_endian.ply"):
+        assert read_own_ply(tmp_path / name) is None, name
+    with pytest.raises(ObjnerfError):
+        read_mesh(tmp_path / "truncated.ply")
+
+
+def test_a_face_beyond_the_vertices_is_a_one_line_error(ball, tmp_path):
+    faces = ball.faces.copy()
+    faces[3, 1] = len(ball.vertices)
+    write_ply(tmp_path / "bad.ply", type(ball)(ball.vertices, faces))
+    with pytest.raises(ObjnerfError, match="vertex indices") as caught:
+        read_mesh(tmp_path / "bad.ply")
+    assert "\n" not in str(caught.value)
+
+
+def test_a_training_job_does_not_import_trimesh(scene, tmp_path):
+    """trimesh's import (scipy.optimize, networkx) was 0.2 to 0.5 s of every training job."""
+    code = ("import sys\nfrom objnerf.cli import compose\nfrom objnerf.train.stage import train_and_evaluate\n"
+            f"cfg = compose('train', ['data={scene}', 'object=sphere', 'out_dir={tmp_path / 'run'}', "
+            + ", ".join(f"'{o}'" for o in TINY_TRAIN) + "])\n"
+            "train_and_evaluate(cfg)\nprint('trimesh' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "run" / "metrics.json").exists()
+    assert done.stdout.strip().splitlines()[-1] == "False"
 
 
 @pytest.fixture

@@ -160,7 +160,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
             print(f"{out_dir.name}: resuming from step {trainer.step_index} ({checkpoint.name})", file=sys.stderr)
         else:
             print(f"{out_dir.name}: {checkpoint.name} is from another config or machine; starting afresh", file=sys.stderr)
-    total = cfg.train.steps
+    total, checkpoint_every = cfg.train.steps, cfg.train.checkpoint_every
     bar = tqdm(total=total, initial=trainer.step_index, desc=f"train {setup.target.name}", unit="step", dynamic_ncols=True)
     while trainer.step_index < total:
         start = time.perf_counter()
@@ -169,7 +169,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
         trainer.samples_seen += samples
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4f}", samples_per_s=f"{trainer.samples_seen / max(trainer.train_seconds, 1e-9):.3g}")
-        if trainer.step_index % cfg.train.checkpoint_every == 0 and trainer.step_index < total:
+        if trainer.step_index % checkpoint_every == 0 and trainer.step_index < total:
             save_checkpoint(checkpoint, trainer, key)
     bar.close()
     phases["train"] = time.perf_counter() - clock

@@ -21,7 +21,7 @@ import torch
 from omegaconf import DictConfig
 
 from objnerf import provenance
-from objnerf.config import plain
+from objnerf.config import plain, settings
 from objnerf.dataset import Dataset, Frame, SceneObject, load_dataset
 from objnerf.errors import ConfigError
 from objnerf.train.engine import losses
@@ -89,6 +89,7 @@ class Trainer:
             # so in every run's log: it is ours, on purpose
             warnings.filterwarnings("ignore", message="The value of the smallest subnormal", category=UserWarning)
         self.cfg, self.setup, self.device = cfg, setup, device
+        self.train_cfg = settings(cfg.train)  # what the steps read (a DictConfig reads slowly)
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         grid_cfg = HashGridConfig(**plain(cfg.train.field))
@@ -129,7 +130,7 @@ class Trainer:
 
     # -- schedules --------------------------------------------------------------------
     def set_learning_rates(self) -> None:
-        t = self.cfg.train
+        t = self.train_cfg
         self.field_optimizer.lr = field_learning_rate(self.step_index, t.steps, t.lr, t.lr_end_fraction,
                                                       t.lr_start_factor, t.lr_start_steps)
         progress = self.step_index / max(1, t.steps)
@@ -138,7 +139,7 @@ class Trainer:
 
     def march_step(self) -> float:
         """This step's metres between samples (:func:`march_step`: coarser for the first steps)."""
-        t = self.cfg.train
+        t = self.train_cfg
         return march_step(self.step_index, self.setup.step, t.samples_per_diagonal,
                           [(t.coarse_samples_per_diagonal, t.coarse_march_steps),
                            (t.medium_samples_per_diagonal, t.medium_march_steps)])
@@ -156,7 +157,7 @@ class Trainer:
         from step ``occupancy_refresh_all_until`` on, every occupied cell and a share
         ``occupancy_refresh_unoccupied_share`` of the others); True if it was refreshed."""
         self.step_index += 1
-        cfg = self.cfg.train
+        cfg = self.train_cfg
         if self.step_index < cfg.occupancy_update_every_step_until or self.step_index % cfg.occupancy_update_every == 0:
             share = cfg.occupancy_refresh_unoccupied_share if self.step_index >= cfg.occupancy_refresh_all_until else 1.0
             self.grid.update(self.field, self.generator, unoccupied_share=share)
@@ -166,7 +167,7 @@ class Trainer:
     def optimise(self) -> tuple[float, int]:
         """Sample rays, render, backpropagate the loss, step the optimisers, and with
         ``samples_per_step`` set, size the next step's batch by :func:`next_ray_count`."""
-        cfg = self.cfg.train
+        cfg = self.train_cfg
         n_rays = self.rays_per_step
         pick, ray_weights = self.draw_rays(n_rays)
         camera = self.pool.camera.index_select(0, pick)
@@ -213,7 +214,7 @@ class Trainer:
     def robust_now(self) -> bool:
         """Whether this step's loss ignores disputed rays (``train.robust_masks``, after its
         warm-up)."""
-        cfg = self.cfg.train
+        cfg = self.train_cfg
         return cfg.robust_masks and self.step_index >= cfg.robust.warmup_fraction * cfg.steps
 
     def draw_rays(self, n_rays: int) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -221,7 +222,7 @@ class Trainer:
         pool (the paper; weights None), or with ``train.positive_fraction`` set, that fraction
         from the positive rays and the rest from the negative ones
         (:func:`~objnerf.train.engine.losses.stratified_ray_weights`)."""
-        fraction = self.cfg.train.positive_fraction
+        fraction = self.train_cfg.positive_fraction
         if fraction is None or len(self.negative_rays) == 0 or n_rays < 2:
             return torch.randint(len(self.pool), (n_rays,), generator=self.generator).to(self.device), None
         # the weights use the fraction the batch really holds, so rounding biases nothing
