@@ -2,7 +2,8 @@
 
 A :class:`TriMesh` is ``vertices`` (V x 3 float64, metres) and ``faces`` (F x 3 int, counter-
 clockwise seen from outside where a mesh is closed). Meshes are written as binary PLY in the world
-frame (docs/interface.md, ``meshes/NAME.ply``) and read in any format trimesh reads.
+frame (docs/interface.md, ``meshes/NAME.ply``) and read in any format trimesh reads (that binary
+layout directly, without importing trimesh).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def merge(meshes: list[TriMesh]) -> TriMesh:
     return TriMesh(np.concatenate(vertices), np.concatenate(faces).astype(np.int64))
 
 
+PLY_FACE = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])  # a face record of write_ply: 3, then three indices
+
+
 def ply_header(n_vertices: int, n_faces: int) -> bytes:
     """The header :func:`write_ply` writes."""
     return ("ply\nformat binary_little_endian 1.0\n"
@@ -62,9 +66,6 @@ def write_ply(path: Path, mesh: TriMesh) -> None:
         handle.write(ply_header(len(vertices), len(faces)))
         handle.write(vertices.tobytes())
         handle.write(faces.tobytes())
-
-
-PLY_FACE = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])
 
 
 def read_mesh(path: Path) -> TriMesh:
