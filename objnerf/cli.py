@@ -40,13 +40,18 @@ def stage_main(config_name: str) -> Callable[[Callable[[DictConfig], Any]], Call
                 fail(str(err))
 
         def main() -> None:
-            # the imports are done (objnerf.startup held collection off for them): their objects
-            # stay out of every later pass, and so, at the end, do the run's
-            gc.enable()
-            gc.freeze()
+            startup = sys.modules.get("objnerf.startup")
+            from_shim = startup is not None and startup.held
+            if from_shim:
+                # the imports are done (objnerf.startup held collection off for them): their
+                # objects stay out of every later pass, and so, at the end, do the run's
+                startup.held = False
+                gc.enable()
+                gc.freeze()
             schemas.register()
             hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(task)()
-            gc.freeze()
+            if from_shim:
+                gc.freeze()
 
         return main
 

@@ -168,11 +168,13 @@ def test_the_configs_and_kernel_sources_are_package_data():
 
 def test_a_stage_collects_garbage_again_once_its_imports_are_done(tmp_path: Path):
     """objnerf.startup holds the collector off for the imports only: the stage itself runs with it
-    on, the imports' objects frozen out of its passes."""
-    code = ("import objnerf.startup\nimport gc, sys\nassert not gc.isenabled()\n"
-            "from objnerf.cli import stage_main\n"
-            "@stage_main('report')\ndef main(cfg):\n    print('collecting', gc.isenabled(), gc.get_freeze_count() > 10000)\n"
-            f"sys.argv = ['report', 'hydra.run.dir={tmp_path}']\nmain()\n")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "collecting True True" in done.stdout
+    on, the imports' objects frozen out of its passes. Called from Python without the shim's
+    import, a stage leaves the collector alone."""
+    stage = ("from objnerf.cli import stage_main\n"
+             "@stage_main('report')\ndef main(cfg):\n    print('collecting', gc.isenabled(), gc.get_freeze_count() > 10000)\n"
+             f"sys.argv = ['report', 'hydra.run.dir={tmp_path}']\nmain()\n")
+    for first, expected in (("import objnerf.startup\nimport gc, sys\nassert not gc.isenabled()\n", "collecting True True"),
+                            ("import gc, sys\n", "collecting True False")):
+        done = subprocess.run([sys.executable, "-c", first + stage], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert expected in done.stdout, (first, done.stdout)
