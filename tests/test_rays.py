@@ -110,3 +110,23 @@ def test_se3_exp_against_the_matrix_exponential():
         generator[:3, :3] = hat(torch.from_numpy(xi[None, 3:]))[0].numpy()
         generator[:3, 3] = xi[:3]
         np.testing.assert_allclose(mine, scipy.linalg.expm(generator), atol=1e-12)
+
+
+def test_world_rays_per_ray_and_shared_poses():
+    """Origins and unit directions against a float64 hand computation, for one pose per ray and
+    for one pose shared; the origins come back contiguous (the samples gather them row by row,
+    several times slower from the strided view of the poses)."""
+    from objnerf.geometry import look_at
+
+    rng = np.random.default_rng(3)
+    c2w = np.stack([look_at(rng.normal(size=3) + [0.0, 0.0, 2.0], np.zeros(3)) for _ in range(7)])
+    dirs = torch.from_numpy(rng.normal(size=(7, 3)))
+    for poses, expected_rotation, expected_origin in ((c2w, c2w[:, :3, :3], c2w[:, :3, 3]),
+                                                      (c2w[0], np.repeat(c2w[None, 0, :3, :3], 7, 0), np.repeat(c2w[None, 0, :3, 3], 7, 0))):
+        origins, directions, cos_theta = world_rays(torch.from_numpy(poses).float(), dirs.float())
+        assert origins.is_contiguous() and origins.shape == (7, 3)
+        world = np.einsum("nij,nj->ni", expected_rotation, dirs.numpy())
+        norm = np.linalg.norm(world, axis=1)
+        np.testing.assert_allclose(origins.numpy(), expected_origin, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(directions.numpy(), world / norm[:, None], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(cos_theta.numpy(), 1.0 / norm, rtol=1e-6)

@@ -22,7 +22,8 @@ def world_rays(c2w: torch.Tensor, camera_dirs: torch.Tensor) -> tuple[torch.Tens
     rotation = c2w[..., :3, :3]
     directions = (rotation @ camera_dirs[..., None])[..., 0] if rotation.dim() == 3 else camera_dirs @ rotation.T
     norm = directions.norm(dim=-1, keepdim=True)
-    origins = c2w[..., :3, 3].expand_as(directions)
+    # contiguous: the samples gather their rays' origins row by row, 4x slower from the strided view
+    origins = c2w[..., :3, 3].expand_as(directions).contiguous()
     return origins, directions / norm, 1.0 / norm[..., 0]
 
 
