@@ -42,6 +42,37 @@ def test_the_kernels_build_with_the_ninja_the_environment_pins(tmp_path: Path):
     assert Path(ninja).parent == Path(sys.executable).parent and version.startswith(pinned), (ninja, version, pinned)
 
 
+def test_a_completed_build_is_loaded_directly(tmp_path: Path):
+    """A build folder's module is loaded without torch's build check only once a load through it
+    has succeeded there (its mark written); no mark, no library, or a damaged one: None, and
+    torch's build runs as before. A process that loaded the kernels here imports no
+    ``torch.utils.cpp_extension``."""
+    import shutil
+
+    from objnerf import kernels
+
+    assert kernels.available(), kernels.build_error
+    built = kernels.build_dir()
+    assert (built / kernels.LOADED_MARK).is_file()  # this session's load wrote it
+    folder = tmp_path / "KEY"
+    folder.mkdir()
+    shutil.copy(built / f"{kernels.MODULE}.so", folder)
+    assert kernels.load_built(folder) is None  # no mark yet
+    (folder / kernels.LOADED_MARK).touch()
+    module = kernels.load_built(folder)
+    assert module is not None and module.march.__doc__ == kernels.extension().march.__doc__
+    damaged = tmp_path / "DAMAGED"  # another folder: the copy above is mapped into this process now
+    damaged.mkdir()
+    (damaged / kernels.LOADED_MARK).touch()
+    assert kernels.load_built(damaged) is None  # marked, but no library
+    (damaged / f"{kernels.MODULE}.so").write_bytes(b"not a library")
+    assert kernels.load_built(damaged) is None
+    probe = ("import sys, torch; from objnerf import kernels; assert kernels.available(); "
+             "print('torch.utils.cpp_extension' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stdout + out.stderr
+
+
 def test_subnormals_are_flushed_in_every_thread():
     """torch.set_flush_denormal flags the calling thread only; ours flags every OpenMP thread, so
     a parallel product that makes subnormals gives exact zeros in every element (checked on the

@@ -15,7 +15,8 @@ on first use, a few minutes, always by the environment's own ninja
 (:func:`environment_ninja_first`). ``KEY`` hashes what the binary depends on: the CPU's
 instruction set (the build uses ``-march=native``), the compiler, the flags, torch and the
 sources. So on a cluster of mixed nodes each kind of CPU gets its own build, and no node loads
-one made for instructions it lacks.
+one made for instructions it lacks; and once a build has loaded, later processes load it
+directly (:func:`load_built`).
 
 The autograd wrappers live beside the plain PyTorch twin each kernel is tested against:
 :class:`objnerf.train.field.encoding.HashGridFused`, :mod:`objnerf.train.field.mlp`,
@@ -126,22 +127,52 @@ def environment_ninja_first():
             os.environ["PATH"] = before
 
 
+MODULE = "objnerf_fused"
+# written into a build's folder once a load through torch's build has succeeded there: the
+# folder's KEY pins sources, flags, compiler, torch and CPU, so its module is then loaded directly
+LOADED_MARK = "loaded"
+
+
+def load_built(folder: Path):
+    """The module a completed build left in ``folder`` (its :data:`LOADED_MARK` written), or None.
+
+    Skips importing ``torch.utils.cpp_extension`` and running ninja to find it up to date: about
+    0.15 s of every process that uses the kernels (a workflow job, a test's subprocess)."""
+    import importlib.util
+
+    library = folder / f"{MODULE}.so"
+    if not (folder / LOADED_MARK).is_file() or not library.is_file():
+        return None
+    spec = importlib.util.spec_from_file_location(MODULE, library)
+    try:
+        module = importlib.util.module_from_spec(spec)  # the dlopen
+        spec.loader.exec_module(module)
+    except ImportError:  # a damaged library: torch's build below checks and rebuilds it
+        return None
+    return module
+
+
 @functools.cache
 def extension():
     """The compiled module, or None (with one warning) when it cannot be built here."""
     global build_error
+    folder = build_dir()
+    module = load_built(folder)
+    if module is not None:
+        return module
     from torch.utils.cpp_extension import load
 
-    folder = build_dir()
     folder.mkdir(parents=True, exist_ok=True)
     try:
         with environment_ninja_first():
-            return load(name="objnerf_fused", sources=[str(s) for s in SOURCES], build_directory=str(folder),
-                        extra_cflags=CFLAGS, extra_ldflags=LDFLAGS, verbose=False)
+            module = load(name=MODULE, sources=[str(s) for s in SOURCES], build_directory=str(folder),
+                          extra_cflags=CFLAGS, extra_ldflags=LDFLAGS, verbose=False)
     except Exception as err:  # a missing compiler must not stop training: the reference still works
         build_error = f"{type(err).__name__}: {str(err).strip().splitlines()[-1] if str(err).strip() else err}"
         warnings.warn(f"fused kernels unavailable, using the plain PyTorch references ({build_error})")
         return None
+    (folder / LOADED_MARK).touch()
+    return module
 
 
 def available() -> bool:
