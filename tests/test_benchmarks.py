@@ -68,6 +68,16 @@ def test_study_pace(cup_close: Path):
     assert "1 jobs of 1 thread(s) side by side" in result.stdout
 
 
+@pytest.mark.slow
+def test_step_cost(cup_close: Path):
+    """Two batch sizes after a few steps: a median line for each and the fit."""
+    result = run_script("step_cost.py", cup_close, "1", "5", "64,128")
+    sizes = [int(m) for m in re.findall(r"^rays\s+(\d+): +\d+ samples, +[\d.]+ ms a step \(median of 12\)$", result.stdout, re.MULTILINE)]
+    assert sizes == [64, 128], result.stdout
+    assert re.search(r"1 thread\(s\) after 5 steps: -?[\d.]+ ms a step \+ -?[\d.]+ us a sample \(least squares over 24 steps\)",
+                     result.stdout), result.stdout
+
+
 def test_fma_peak_builds_and_runs(tmp_path: Path):
     compiler = shutil.which("g++")
     if compiler is None:
