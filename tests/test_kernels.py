@@ -53,7 +53,7 @@ def test_a_completed_build_is_loaded_directly(tmp_path: Path):
 
     assert kernels.available(), kernels.build_error
     built = kernels.build_dir()
-    assert (built / kernels.LOADED_MARK).is_file()  # this session's load wrote it
+    assert (built / kernels.LOADED_MARK).is_file()  # written by the first load through torch's build here
     folder = tmp_path / "KEY"
     folder.mkdir()
     shutil.copy(built / f"{kernels.MODULE}.so", folder)
