@@ -80,3 +80,37 @@ def test_every_relative_link_resolves(doc: str):
              if not target.startswith(("http", "#", "mailto:"))]
     missing = [t for t in links if t and not ((REPO / doc).parent / t).exists()]
     assert not missing, missing
+
+
+DECIMAL = re.compile(r"(?<![\w.])-?\d+\.\d+(?![\w.])")
+
+
+def section(text: str, heading: str) -> str:
+    """The body of a ``## heading`` section: up to the next ``## `` heading."""
+    start = text.index(f"\n## {heading}\n")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end > 0 else None]
+
+
+def report_numbers(folder: str) -> set[str]:
+    return {n for name in ("findings.md", "table2.md", "surface.md") if (REPO / folder / name).is_file()
+            for n in DECIMAL.findall((REPO / folder / name).read_text())}
+
+
+@pytest.mark.parametrize("doc, heading, folder", [
+    ("docs/results.md", "Findings of the study", "docs/results/study"),
+    ("docs/results.md", "Ours, beyond the paper", "docs/results/study"),
+    ("docs/results.md", "What the default run already shows", "docs/results/smoke"),
+    ("README.md", "Results", "docs/results/study"),
+])
+def test_the_quoted_results_are_the_reports_numbers(doc: str, heading: str, folder: str):
+    """The verdicts quote a committed report: every decimal number they give is printed there
+    (a number copied by hand and mistyped, or left from an older study, is not)."""
+    quoted = DECIMAL.findall(section((REPO / doc).read_text(), heading))
+    assert quoted, f"{doc}, {heading}: no numbers found: the section or the pattern is wrong"
+    missing = sorted(set(quoted) - report_numbers(folder))
+    assert not missing, f"{doc}, {heading}: not in {folder}'s findings.md, table2.md or surface.md: {missing}"
+
+
+def test_the_number_check_catches_a_mistyped_number():
+    assert DECIMAL.findall("0.420 -> 2.354 cm, 98.4 %, x2.12, v1.2.3, 3.") == ["0.420", "2.354", "98.4"]
