@@ -1,8 +1,9 @@
 # The full local study (`snakemake --cores all reproduce_all --config profile=study`): every
 # experiment, the mask-robust one included, all four objects, both methods where the paper has the
 # experiment (Table II, Figs. 7 and 8), at 320x240, sized to run alone on a 2-core machine in about
-# an hour (1 h 7 min measured: docs/workflow.md). Left out to fit that: 50 and 200 views in Fig. 7 (10, 25, 100 remain), mask IoUs 0.9 and
-# 0.8 in Fig. 8 (1.0, 0.85, 0.7 remain); profile=paper has them all, with the paper's sizes.
+# an hour (1 h 7 min measured: docs/workflow.md). Left out to fit that: 50 and 200 views in Fig. 7
+# (10, 25, 100 remain), mask IoUs 0.9 and 0.8 in Fig. 8 (1.0, 0.85, 0.7 remain); profile=paper has
+# them all, with the paper's sizes.
 # Sizes by measurement (docs/workflow.md, "Choosing the profiles' sizes"): the small field at 1200
 # steps of 1024 rays is past the knee of the quality-against-time curve (benchmarks/step_budget.py).
 name: study
