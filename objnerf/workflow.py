@@ -198,6 +198,47 @@ def all_runs(experiments: dict[str, Experiment]) -> list[Run]:
     return [run for experiment in experiments.values() for run in expand(experiment)]
 
 
+@dataclass(frozen=True)
+class TrainBatch:
+    """Training runs of one dataset and split that one process trains (:mod:`objnerf.train.batch`)."""
+
+    runs: tuple[Run, ...]
+
+    @property
+    def dataset(self) -> str:
+        return self.runs[0].dataset
+
+    @property
+    def name(self) -> str:
+        """Its log's and benchmark file's path: the first run's, with ``+K`` for the K runs after it
+        (:func:`objnerf.job_resources.runs_in_benchmark` reads it back)."""
+        first = self.runs[0]
+        more = f"+{len(self.runs) - 1}" if len(self.runs) > 1 else ""
+        return f"{first.scene}/{first.poses}__{first.masks}/{first.split}/{Path(first.run_dir).name}{more}"
+
+
+def train_batches(runs: list[Run], size: int) -> list[TrainBatch]:
+    """The runs (each run folder once) in batches of at most ``size`` runs of one dataset and split,
+    each dataset's runs split as evenly as that allows (14 runs at 4: 3, 4, 3 and 4).
+
+    >>> profile, experiments = load_profile("smoke")
+    >>> [len(b.runs) for b in train_batches(all_runs(experiments), 4) if b.dataset.endswith("cup-r0.6/poses_ideal__masks_ideal")]
+    [3, 4, 3, 4]
+    """
+    if size < 1:
+        raise ValueError(f"train_batch must be at least 1, got {size}")
+    groups: dict[tuple[str, str], dict[str, Run]] = {}
+    for run in runs:
+        groups.setdefault((run.dataset, run.split), {}).setdefault(run.run_dir, run)
+    batches = []
+    for key in sorted(groups):
+        group = [groups[key][run_dir] for run_dir in sorted(groups[key])]
+        count = -(-len(group) // size)  # ceil
+        bounds = [len(group) * i // count for i in range(count + 1)]
+        batches += [TrainBatch(tuple(group[start:end])) for start, end in zip(bounds, bounds[1:])]
+    return batches
+
+
 # ----------------------------------------------------------------------------- stage arguments
 
 

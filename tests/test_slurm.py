@@ -20,7 +20,7 @@ import yaml
 
 from objnerf import workflow as study
 from objnerf.job_resources import load as load_resources, read_benchmark
-from tests.test_workflow import REPO, SNAKEMAKE, job_table, snakemake
+from tests.test_workflow import DEFAULT_TRAIN_BATCH, REPO, SNAKEMAKE, job_table, snakemake
 
 pytestmark = pytest.mark.slow
 CLUSTER = REPO / "workflow" / "slurm" / "local-cluster.sh"
@@ -56,10 +56,13 @@ def cluster():
         subprocess.run(["bash", str(CLUSTER), "down"], capture_output=True, timeout=60)
 
 
-def one_run() -> str:
-    """The tiny profile's first baseline run of the paper's method: render, poses, masks, train."""
+def one_run() -> tuple[str, str]:
+    """The tiny profile's first baseline run of the paper's method (render, poses, masks, train),
+    and the rule of its training job: the batch of runs it is trained in (train_batch's default)."""
     _, experiments = study.load_profile("tiny")
-    return next(run.run_dir for run in study.all_runs(experiments) if run.experiment == "baseline" and run.method == "paper")
+    run = next(run.run_dir for run in study.all_runs(experiments) if run.experiment == "baseline" and run.method == "paper")
+    batches = study.train_batches(study.all_runs(experiments), DEFAULT_TRAIN_BATCH)
+    return run, next(f"train_{i:03d}" for i, batch in enumerate(batches) if run in [r.run_dir for r in batch.runs])
 
 
 def metrics_of(results: Path, run: str) -> dict:
@@ -87,7 +90,7 @@ def files_under(folder: Path) -> dict[str, int]:
 
 
 def test_a_run_of_the_tiny_profile_under_slurm_survives_scancel_and_oom_and_equals_the_local_one(cluster, tmp_path: Path):
-    run = one_run()
+    run, rule = one_run()
     local, slurm = tmp_path / "local", tmp_path / "slurm"
     by_hand = snakemake(str(local / run), "--cores", "2", "--config", "profile=tiny", f"results={local}")
     assert by_hand.returncode == 0, by_hand.stderr[-3000:]
@@ -117,9 +120,9 @@ def test_a_run_of_the_tiny_profile_under_slurm_survives_scancel_and_oom_and_equa
     rerun = snakemake(str(slurm / run), *LOCAL, "--retries", "1", "--config", "profile=tiny", f"results={slurm}", f"resources={short}")
     log = rerun.stdout + rerun.stderr
     assert rerun.returncode == 0, log[-4000:]
-    assert job_table(rerun.stdout + rerun.stderr) == {"train": 1, "total": 1}, "the rerun redid more than the cancelled job"
+    assert job_table(rerun.stdout + rerun.stderr) == {rule: 1, "total": 1}, "the rerun redid more than the cancelled job"
     assert files_under(slurm / "datasets") == datasets, "the rerun touched the datasets the cancelled run had finished"
-    slurm_logs = "".join(path.read_text(errors="replace") for path in (REPO / ".snakemake" / "slurm_logs" / "rule_train").rglob("*.log")
+    slurm_logs = "".join(path.read_text(errors="replace") for path in (REPO / ".snakemake" / "slurm_logs" / f"rule_{rule}").rglob("*.log")
                          if path.stat().st_mtime > time.time() - 900)
     assert "Exceeded job memory limit" in slurm_logs, "SLURM's reason for killing the first attempt is not in its log"
     assert metrics_of(slurm, run) == metrics_of(local, run)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -209,6 +211,71 @@ def test_an_interrupted_run_resumes(cup_close: Path, tmp_path: Path):
         assert np.abs(a - b).max() < 1e-3, name
     assert resumed["iou"] > 0.5 and abs(resumed["iou"] - uninterrupted["iou"]) < 1e-3
 
+
+
+TIMINGS = ("train_seconds", "samples_per_second", "phase_seconds")
+
+
+def run_files(run: Path) -> dict[str, bytes]:
+    """A run folder's files, with what says when and where it ran taken out: its timings (metrics.json)
+    and its own folder's path (metrics.json, config.yaml)."""
+    files = {}
+    for path in sorted(p for p in run.rglob("*") if p.is_file()):
+        data = path.read_bytes().replace(str(run).encode(), b"RUN")
+        if path.name == "metrics.json":
+            metrics = json.loads(data)
+            data = json.dumps({key: value for key, value in metrics.items() if key not in TIMINGS}, sort_keys=True).encode()
+        files[str(path.relative_to(run))] = data
+    return files
+
+
+def test_a_batch_trains_each_run_as_a_process_of_its_own_would(cup_close: Path, tmp_path: Path):
+    """Two runs trained one after the other in one process (objnerf.train.batch; the second with
+    depth and another seed, so that anything the first left behind would show) write what two
+    processes write: the same metrics, renders and mesh, bit for bit; no checkpoint is left."""
+    common = [f"data={cup_close}", "object=cup", "train.steps=60", "eval.max_views=1", "train.threads=1", *SMALL_TRAIN]
+    runs = [[*common, "seed=0", "train.depth=false"], [*common, "seed=1", "train.depth=true"]]
+    batch = run_stage("objnerf.train.batch", *(shlex.join([*run, f"out_dir={tmp_path / 'batch' / str(i)}"])
+                                               for i, run in enumerate(runs)))
+    assert batch.returncode == 0, batch.stderr[-3000:]
+    assert "run 2 of 2" in batch.stderr and batch.stdout.count("wrote ") == 2
+    for i, run in enumerate(runs):
+        alone = run_stage("objnerf.train", *run, f"out_dir={tmp_path / 'alone' / str(i)}")
+        assert alone.returncode == 0, alone.stderr[-3000:]
+        batched, single = run_files(tmp_path / "batch" / str(i)), run_files(tmp_path / "alone" / str(i))
+        assert sorted(batched) == sorted(single) and "mesh.ply" in single and "renders/0008_depth.npy" in single
+        assert [name for name in single if batched[name] != single[name]] == [], f"run {i}"
+    second = json.loads((tmp_path / "batch" / "1" / "metrics.json").read_text())["phase_seconds"]
+    assert second["startup"] < 1.0  # its start is its config's composition alone: no imports
+    assert not list(tmp_path.rglob("*.checkpoint.pt"))
+
+
+def test_a_batch_stopped_part_way_trains_only_what_was_left(tiny_dataset: Path, tmp_path: Path):
+    """A bad second run stops the batch with one line naming it; the first run's checkpoint stays,
+    so the batch run again evaluates it from there, writing the same files, without training it
+    again; once every run is written no checkpoint is left."""
+    common = [f"data={tiny_dataset}", "object=cup", "train.steps=20", "train.rays_per_step=64", "eval.previews=0",
+              "eval.mesh.resolution=16", "train.threads=1"]
+    first = shlex.join([*common, f"out_dir={tmp_path / 'first'}"])
+    stopped = run_stage("objnerf.train.batch", first, shlex.join([*common, "train.n_views=99", f"out_dir={tmp_path / 'second'}"]))
+    assert stopped.returncode == 2, stopped.stderr[-3000:]
+    last = stopped.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: train.n_views:") and f"run 2 of 2: out_dir={tmp_path / 'second'}" in last, last
+    assert (tmp_path / ".first.checkpoint.pt").exists() and not (tmp_path / "second").exists()
+    written = run_files(tmp_path / "first")
+    shutil.rmtree(tmp_path / "first")  # as Snakemake removes a failed job's outputs
+    again = run_stage("objnerf.train.batch", first, shlex.join([*common, f"out_dir={tmp_path / 'second'}"]))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "first: resuming from step 20" in again.stderr
+    assert run_files(tmp_path / "first") == written
+    assert (tmp_path / "second" / "metrics.json").exists() and not list(tmp_path.glob(".*.checkpoint.pt"))
+
+
+def test_a_batchs_bad_overrides_are_one_line():
+    result = run_stage("objnerf.train.batch", "data=x object=cup out_dir=y train.stpes=3")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: overrides:") and "train.stpes" in last and "run 1 of 1" in last, last
 
 def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_dataset: Path):
     """Each step's rate against the closed form lr * f^(k / K) * b^(1 - k / S) for k < S, where

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -15,14 +16,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import yaml
 
 from objnerf import workflow as study
-from objnerf.job_resources import job_resources
+from objnerf.job_resources import job_resources, runs_in_benchmark
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.slow  # every test here runs Snakemake, most of them the whole tiny DAG
 
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+# the workflow's own default (workflow/schemas/config.schema.yaml): runs a training job trains
+DEFAULT_TRAIN_BATCH = yaml.safe_load((REPO / "workflow" / "schemas" / "config.schema.yaml").read_text())["properties"]["train_batch"]["default"]
 
 
 def snakemake(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -65,13 +69,13 @@ def test_the_paper_profile_trains_the_papers_method_only():
 
     result = snakemake("-n", "-p", "reproduce_all", "--config", "profile=paper")
     assert result.returncode == 0, result.stderr[-3000:]
-    commands = [shlex.split(line.split("Shell command:", 1)[-1]) for line in (result.stdout + result.stderr).splitlines()
-                if " -m objnerf.train " in line]
+    batches = [shlex.split(line.split("Shell command:", 1)[-1]) for line in (result.stdout + result.stderr).splitlines()
+               if " -m objnerf.train.batch " in line]
+    runs = [shlex.split(run) for words in batches for run in words[words.index("objnerf.train.batch") + 1:words.index("2>")]]
     profile, experiments = study.load_profile("paper")
-    assert len(commands) == len({run.run_dir for run in study.all_runs(experiments)})
+    assert len(runs) == len({run.run_dir for run in study.all_runs(experiments)})
     kinds = set()
-    for words in commands:
-        args = words[words.index("objnerf.train") + 1:words.index("2>")]
+    for args in runs:
         assert "train=paper" in args and next(a for a in args if a.startswith("out_dir=")).endswith("_paper"), args
         kinds.add(tuple(a for a in args if not a.startswith(("data=", "out_dir=", "object=", "seed=", "train.n_views="))))
     assert 1 < len(kinds) < 20, len(kinds)
@@ -115,11 +119,16 @@ def test_a_tiny_dag_end_to_end(tiny_dag_killed_and_rerun):
     assert ("No pixel was left out" in table) == all(int(row["eval_masked_pixels"]) == 0 for row in rows)
     findings = (results / "report" / "findings.md").read_text()
     assert findings.index("# Method: the paper's") < findings.index("# Method: ours") and f"at commit {head}" in findings
-    # every job's time and memory (benchmark:), one file per job of every rule
-    for stage, count in (("render", 2), ("poses", 1), ("masks", 1), ("train", len({row["run_dir"] for row in rows}))):
+    # every job's time and memory (benchmark:), one file per job of every rule; the training jobs'
+    # files name the runs they timed, each run once
+    for stage, count in (("render", 2), ("poses", 1), ("masks", 1)):
         timings = list((results / "benchmarks" / stage).rglob("*.tsv"))
         assert len(timings) >= count, stage
         assert all(float(t.read_text().splitlines()[1].split("\t")[0]) > 0 for t in timings), stage
+    batches = study.train_batches(study.all_runs(study.load_profile("tiny")[1]), DEFAULT_TRAIN_BATCH)
+    timings = sorted((results / "benchmarks" / "train").rglob("*.tsv"))
+    assert sorted(str(results / "benchmarks" / "train" / f"{batch.name}.tsv") for batch in batches) == [str(t) for t in timings]
+    assert sum(runs_in_benchmark(t) for t in timings) == len({row["run_dir"] for row in rows}) > len(timings)
     assert (results / "benchmarks" / "report.tsv").exists() and (results / "benchmarks" / "aggregate.tsv").exists()
     again = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}", "-n")
     assert "Nothing to be done" in again.stdout + again.stderr
@@ -224,6 +233,11 @@ def test_lint_is_clean():
     assert "Congratulations, your workflow is in a good condition!" in result.stdout + result.stderr
 
 
+def train_jobs(jobs: dict[str, int]) -> int:
+    """The training jobs in a job table: the rule train's (train_batch=1) or the batches' (train_000, ...)."""
+    return sum(count for name, count in jobs.items() if re.fullmatch(r"train(_\d+)?", name))
+
+
 def job_table(output: str) -> dict[str, int]:
     """Snakemake's "Job stats" table (``job count`` rows up to ``total``) as a dict."""
     lines = output[output.index("Job stats:"):].splitlines()[3:]
@@ -242,24 +256,48 @@ def test_slurm_profile_dry_run():
     jobs = job_table(result.stdout)
     _, experiments = study.load_profile("paper")
     runs = study.all_runs(experiments)
-    assert jobs["train"] == len({run.run_dir for run in runs})  # the whole paper study, each run once
+    batches = study.train_batches(runs, DEFAULT_TRAIN_BATCH)
+    assert train_jobs(jobs) == len(batches) and all(jobs[f"train_{i:03d}"] == 1 for i in range(len(batches)))
     assert jobs["render"] == len({run.scene for run in runs})
     assert jobs["total"] == sum(count for name, count in jobs.items() if name != "total")
+    one_a_run = snakemake("-n", "--profile", "workflow/profiles/slurm", "reproduce_all", "--config", "profile=paper", "train_batch=1")
+    assert one_a_run.returncode == 0, one_a_run.stderr[-3000:]
+    assert job_table(one_a_run.stdout)["train"] == len({run.run_dir for run in runs})  # the whole paper study, each run once
+
+
+def test_a_batch_is_runs_of_one_dataset_and_split_each_run_in_one():
+    """Every run of the study profile is in exactly one batch, of at most train_batch runs of one
+    dataset and split, each dataset's split as evenly as its count allows."""
+    _, experiments = study.load_profile("study")
+    runs = study.all_runs(experiments)
+    for size in (1, 3, DEFAULT_TRAIN_BATCH):
+        batches = study.train_batches(runs, size)
+        assert sorted(run.run_dir for batch in batches for run in batch.runs) == sorted({run.run_dir for run in runs})
+        assert all(len({(run.dataset, run.split) for run in batch.runs}) == 1 for batch in batches)
+        sizes = {}
+        for batch in batches:
+            sizes.setdefault((batch.dataset, batch.runs[0].split), []).append(len(batch.runs))
+        assert all(max(group) <= size and max(group) - min(group) <= 1 for group in sizes.values()), size
+        assert len({batch.name for batch in batches}) == len(batches)
+    with pytest.raises(ValueError, match="at least 1"):
+        study.train_batches(runs, 0)
 
 
 def test_each_job_asks_for_its_measured_resources_and_a_retry_for_more_memory():
     """The rules' mem_mb, runtime, cpus_per_task and threads are objnerf/conf/resources.yaml's
     for the profile that runs; a second attempt asks for twice the memory."""
     measured = job_resources("tiny", "train")
-    for attempt in (1, 2):
+    first = study.train_batches(study.all_runs(study.load_profile("tiny")[1]), DEFAULT_TRAIN_BATCH)[0]
+    for attempt, batch in ((1, DEFAULT_TRAIN_BATCH), (2, DEFAULT_TRAIN_BATCH), (1, 1)):
         result = snakemake("-n", "-p", "--attempt", str(attempt), "--profile", "workflow/profiles/slurm", "reproduce_all",
-                           "--config", "profile=tiny", "results=/nonexistent/results")
+                           "--config", "profile=tiny", "results=/nonexistent/results", f"train_batch={batch}")
         assert result.returncode == 0, result.stderr[-3000:]
-        train = result.stdout[result.stdout.index("rule train:"):]
+        train = result.stdout[result.stdout.index("rule train_000:" if batch > 1 else "rule train:"):]
+        runs = len(first.runs) if batch > 1 else 1  # a batch asks for its runs' time
         resources = dict(item.split("=", 1) for item in train[train.index("resources: ") + 11:].splitlines()[0].split(", "))
         assert int(resources["mem_mb"]) == measured.mem_mb * attempt
-        assert int(resources["runtime"]) == measured.runtime and int(resources["cpus_per_task"]) == measured.cpus_per_task
-        assert f"'train.threads={measured.cpus_per_task}'" in train.split("rule ", 2)[1]
+        assert int(resources["runtime"]) == measured.runtime * runs and int(resources["cpus_per_task"]) == measured.cpus_per_task
+        assert train.split("rule ", 2)[1].count(f"train.threads={measured.cpus_per_task}") == runs
 
 
 def test_a_profiles_null_reaches_training_as_null():
@@ -289,7 +327,8 @@ def test_config_typos_fail_before_any_job(tmp_path: Path):
     profile.write_text(tiny)  # the same profile without the typo is a valid study of one's own
     fine = snakemake("-n", "reproduce_all", "--config", f"profile={profile}", f"results={tmp_path / 'c'}")
     assert fine.returncode == 0, fine.stderr[-3000:]
-    assert job_table(fine.stdout)["train"] == len({r.run_dir for r in study.all_runs(study.load_profile("tiny")[1])})
+    assert train_jobs(job_table(fine.stdout)) == len(study.train_batches(study.all_runs(study.load_profile("tiny")[1]),
+                                                                          DEFAULT_TRAIN_BATCH))
     assert not any((tmp_path / name).exists() for name in "abc")
 
 

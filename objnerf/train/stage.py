@@ -136,10 +136,17 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError("train.field.base_resolution", f"need 1 <= base_resolution <= finest_resolution, got {grid.base_resolution}, {grid.finest_resolution}")
 
 
-def train_and_evaluate(cfg: DictConfig) -> Path:
+def checkpoint_path(out_dir: Path) -> Path:
+    """Where a run's checkpoint waits while it trains: ``.R.checkpoint.pt`` beside ``R``."""
+    return out_dir.with_name(f".{out_dir.name}.checkpoint.pt")
+
+
+def train_and_evaluate(cfg: DictConfig, startup_seconds: float | None = None, keep_checkpoint: bool = False) -> Path:
+    """Train the run and write ``out_dir``. ``keep_checkpoint``: leave the final checkpoint beside
+    it (:mod:`objnerf.train.batch` removes its runs' checkpoints once all are written)."""
     # where a job's wall time goes (metrics.json "phase_seconds"): startup is the imports and the
-    # config's composition, before this call
-    phases = {"startup": provenance.process_age_seconds()}
+    # config's composition, before this call (a batch's later runs: their composition only)
+    phases = {"startup": provenance.process_age_seconds() if startup_seconds is None else startup_seconds}
     clock = time.perf_counter()
     check_config(cfg)
     out_dir = Path(cfg.out_dir).absolute()
@@ -151,7 +158,7 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
         raise ConfigError("train.depth", f"{cfg.data} has no depth maps for its training frames: set train.depth=false")
     trainer = Trainer(cfg, setup, device)
     phases["prepare"], clock = time.perf_counter() - clock, time.perf_counter()
-    checkpoint = out_dir.with_name(f".{out_dir.name}.checkpoint.pt")
+    checkpoint = checkpoint_path(out_dir)
     key = fingerprint(cfg, trainer.compute)
     if checkpoint.exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
@@ -180,8 +187,20 @@ def train_and_evaluate(cfg: DictConfig) -> Path:
         save_checkpoint(checkpoint, trainer, key)
         print(f"{out_dir.name}: evaluation failed; the trained field is kept in {checkpoint.name}", file=sys.stderr)
         raise
-    checkpoint.unlink(missing_ok=True)
+    if keep_checkpoint:
+        save_checkpoint(checkpoint, trainer, key)
+    else:
+        checkpoint.unlink(missing_ok=True)
     return out_dir
+
+
+def summary(out_dir: Path) -> str:
+    """The line a finished run prints: where it went and its headline metrics."""
+    metrics = io.read_json(out_dir / "metrics.json")
+    value = lambda key: metrics.get(key, float("nan"))
+    return (f"wrote {out_dir}: depth MAE {value('depth_mae_cm'):.3f} cm, IoU {value('iou'):.4f}, "
+            f"PSNR {value('psnr'):.2f} dB, {metrics['samples_per_second']:.3g} samples/s"
+            + (f"; not computed: {', '.join(metrics['not_computed'])}" if metrics.get("not_computed") else ""))
 
 
 def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path, phases: dict[str, float | None] | None = None) -> None:
@@ -222,10 +241,4 @@ def write_run(cfg: DictConfig, trainer: Trainer, out_dir: Path, phases: dict[str
 
 @stage_main("train")
 def main(cfg: DictConfig) -> None:
-    out = train_and_evaluate(cfg)
-    metrics = io.read_json(out / "metrics.json")
-    value = lambda key: metrics.get(key, float("nan"))
-    print(f"wrote {out}: depth MAE {value('depth_mae_cm'):.3f} cm, IoU {value('iou'):.4f}, "
-          f"PSNR {value('psnr'):.2f} dB, {metrics['samples_per_second']:.3g} samples/s"
-          + (f"; not computed: {', '.join(metrics['not_computed'])}" if metrics.get("not_computed") else ""))
-
+    print(summary(train_and_evaluate(cfg)))

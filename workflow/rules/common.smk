@@ -1,5 +1,6 @@
 # Loads and validates the workflow config: which profile (objnerf/conf/profile/NAME.yaml) to run, and
 # from it (objnerf.workflow) every dataset and training run. No axis is written here.
+import shlex
 import sys
 from pathlib import Path
 
@@ -15,16 +16,18 @@ validate(config, "../schemas/config.schema.yaml")  # unknown keys fail here, wit
 PROFILE, EXPERIMENTS = study.load_profile(config["profile"])
 RESULTS = Path(config["results"])
 RUNS = study.all_runs(EXPERIMENTS)
+TRAIN_BATCH = config["train_batch"]  # runs a training job trains (objnerf.train.batch); 1: the rule train, a job a run
 RESOURCES = load_resources(Path(workflow.basedir) / config["resources"])  # relative to the repository
 if workflow.is_main_process:  # not again in each job's own Snakemake on a cluster node
     study.check_stage_configs(PROFILE, EXPERIMENTS)  # each stage's config composed now: a typo fails before any job
 
 
-def measured(rule_name):
+def measured(rule_name, runs=1):
     """The cluster resources of the rule's jobs in this profile, from its measured benchmark files
-    (objnerf/conf/resources.yaml): mem_mb grows with each retry (attempt 2 asks twice as much)."""
+    (objnerf/conf/resources.yaml): mem_mb grows with each retry (attempt 2 asks twice as much); a
+    training job of several runs asks for their runtimes' sum."""
     job = job_resources(config["profile"], rule_name, RESOURCES)
-    return {"mem_mb": lambda wildcards, attempt: job.mem_mb * attempt, "runtime": job.runtime,
+    return {"mem_mb": lambda wildcards, attempt: job.mem_mb * attempt, "runtime": job.runtime * runs,
             "cpus_per_task": job.cpus_per_task}
 
 
@@ -60,6 +63,16 @@ def user_object_runs(wildcards):
 
 def quoted(args):
     return " ".join(f"'{arg}'" for arg in args)
+
+
+def batch_args(batch):
+    """The arguments of objnerf.train.batch for a batch of runs: each run's overrides as one shell
+    word (threads are known when the job starts: --cores caps them)."""
+    def args(wildcards, threads):
+        return " ".join(shlex.quote(shlex.join([f"data={RESULTS / batch.dataset}", f"out_dir={RESULTS / run.run_dir}",
+                                                *study.train_args(run.split, Path(run.run_dir).name, PROFILE, threads)]))
+                        for run in batch.runs)
+    return args
 
 
 wildcard_constraints:

@@ -18,6 +18,13 @@ properties:
     type: string
     description: the measured resources of each profile's jobs (mem_mb, runtime, cpus_per_task; objnerf/job_resources.py), a path relative to the repository or absolute
     default: objnerf/conf/resources.yaml
+  train_batch:
+    type: integer
+    minimum: 1
+    description: >-
+      training runs of one dataset and split that one job trains, one after another in one process
+      (objnerf.train.batch): a process's start, about 1.5 s, is paid once a job; 1 gives a job a run
+    default: 4
   allow_mixed:
     type: boolean
     description: let the report pool runs of different commits or compute records (else it refuses)

@@ -1,0 +1,89 @@
+"""``python -m objnerf.train.batch``: several training runs in one process, one after another.
+
+    python -m objnerf.train.batch "data=E object=cup out_dir=R1 seed=0" \\
+        "data=E object=cup out_dir=R2 train.depth=true"
+
+Each argument is one run's overrides, exactly as ``python -m objnerf.train`` takes them, written as
+one shell line (split with :func:`shlex.split`). The workflow trains the runs of a dataset and
+split this way, ``train_batch`` at a time (``--config train_batch=N``): a process's start, the
+imports that are most of a short job's time outside training, is paid once a batch instead of
+once a run. Each run writes what ``python -m objnerf.train`` with the same overrides writes, bit
+for bit; in its ``metrics.json`` ``phase_seconds.startup`` is the process's start for the first
+run and the config's composition for the others.
+
+Each run's final checkpoint stays beside its folder until every run of the batch is written: a
+batch stopped part way and run again (Snakemake removes all of a failed job's outputs) trains only
+what was left and evaluates the rest again from its checkpoint. Bad input stops the batch at that
+run, with one line naming it and exit status 2, as the stage does.
+"""
+
+from __future__ import annotations
+
+if __name__ == "__main__":
+    import objnerf.startup  # noqa: F401  (first, as every stage's shim: see its docstring)
+
+import gc
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
+
+from objnerf.cli import compose, fail
+from objnerf.errors import ObjnerfError
+from objnerf.train.stage import checkpoint_path, summary, train_and_evaluate
+
+USAGE = 'usage: python -m objnerf.train.batch "RUN OVERRIDES" ["RUN OVERRIDES" ...] (one shell line of train overrides a run)'
+
+
+def run_batch(runs: list[list[str]], startup_seconds: float | None = None) -> list[Path]:
+    """Train and evaluate each run's overrides in turn; its folder is written before the next
+    starts. The checkpoints are removed once the last folder is written."""
+    written = []
+    for index, overrides in enumerate(runs):
+        which = f"run {index + 1} of {len(runs)}"
+        clock = time.perf_counter()
+        try:
+            cfg = compose("train", overrides)
+        except (HydraException, OmegaConfBaseException) as err:  # an unknown key, a bad value
+            raise ObjnerfError("overrides", f"{' '.join(str(err).split())} ({which}: {shlex.join(overrides)})") from None
+        composed = time.perf_counter() - clock
+        print(f"{which}: {cfg.out_dir}", file=sys.stderr)
+        try:
+            # the last run's checkpoint would be removed at once: it is not kept
+            out_dir = train_and_evaluate(cfg, startup_seconds if index == 0 else composed, keep_checkpoint=index < len(runs) - 1)
+        except ObjnerfError as err:
+            raise type(err)(err.where, f"{err.what} ({which}: out_dir={cfg.out_dir})") from None
+        written.append(out_dir)
+        print(summary(out_dir))
+        gc.collect()  # the last run's field and optimisers, before the next one's are made
+    for out_dir in written:
+        checkpoint_path(out_dir).unlink(missing_ok=True)
+    return written
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or any(arg in ("-h", "--help") for arg in args):
+        print(USAGE, file=sys.stderr)
+        sys.exit(0 if args else 2)
+    startup = sys.modules.get("objnerf.startup")
+    if startup is not None and startup.held:
+        startup.held = False  # as objnerf.cli.stage_main: the imports' objects stay out of later passes
+        gc.enable()
+        gc.freeze()
+    from objnerf import provenance
+
+    startup_seconds = provenance.process_age_seconds()
+    try:
+        run_batch([shlex.split(arg) for arg in args], startup_seconds)
+    except ObjnerfError as err:
+        fail(str(err))
+    except ValueError as err:  # shlex: an unclosed quote
+        fail(f"overrides: {err}")
+
+
+if __name__ == "__main__":
+    main()
