@@ -1,8 +1,8 @@
 """What a study's training job costs as the workflow runs it (README, "The paper profile").
 
 ``python benchmarks/study_pace.py DATASET PROFILE RUN [JOBS [THREADS]]``: starts JOBS copies (default
-2) of the workflow's training job RUN of PROFILE (its overrides from ``python -m objnerf.workflow job-args``) on
-DATASET side by side, THREADS threads each (default 1, what the workflow gives a training job;
+2) of the workflow's training run RUN of PROFILE (its overrides from ``python -m objnerf.workflow job-args``), a
+process each, on DATASET side by side, THREADS threads each (default 1, what the workflow gives a training job;
 ``snakemake --cores 2`` runs two such jobs at a time), and prints each job's wall time (process
 start, data loading, training, evaluation and mesh), its training seconds, where the rest went
 (``metrics.json``'s ``phase_seconds``) and its peak memory,

@@ -17,9 +17,10 @@ example, three jobs with ``max_rss`` 610, 702, 655 MB and ``s`` 31, 40, 35 give,
 1.5, 250 MB and 3, ``mem_mb = 1400`` (702 * 1.5 + 250 = 1303) and ``runtime = 2``, raised to the
 floor of 5.
 A job that still runs out of memory is retried with ``attempt`` times its ``mem_mb``.
-The training rule's figures are a run's: a job that trained K runs (``NAME+K-1.tsv``,
-:mod:`objnerf.train.batch`) counts its ``s`` and ``cpu_time`` as K runs' time, and the workflow asks
-K times a run's runtime for a job of K runs.
+The training rule's figures are a run's: a job that trained its first run and K more
+(``FIRST_RUN+K.tsv``, :mod:`objnerf.train.batch`) counts as K + 1 runs of its mean time, and the
+workflow asks a job of K + 1 runs for K + 1 times a run's runtime. The margin covers the spread
+of a batch's runs about their mean (each run's own time is its ``metrics.json``'s ``phase_seconds``).
 
 A profile not measured names the measured one whose jobs bound its own (``bounded_by``: the
 same rules at equal or larger images and schedules). Regenerate a profile's entry with::
@@ -101,7 +102,7 @@ def runs_in_benchmark(path: Path) -> int:
     >>> runs_in_benchmark(Path("cup_v10_d0_x0_s0_ours+3.tsv")), runs_in_benchmark(Path("cup_v10_d0_x0_s0_ours.tsv"))
     (4, 1)
     """
-    match = re.search(r"\+(\d+)$", path.stem)
+    match = re.search(r"_(?:paper|ours)\+(\d+)$", path.stem)
     return 1 + int(match[1]) if match else 1
 
 
@@ -124,9 +125,9 @@ def measure(benchmarks: Path, margins: dict) -> dict[str, dict]:
     for path in sorted(benchmarks.rglob("*.tsv")):
         if path.relative_to(benchmarks).parts[0] == "user":
             continue  # a user's capture: its sizes say nothing about a profile's
-        job = read_benchmark(path)
-        runs = runs_in_benchmark(path)  # a training job of several runs: each run's share of its time
-        jobs.setdefault(rule_of(path, benchmarks), []).append({**job, "s": job["s"] / runs, "cpu_time": job["cpu_time"] / runs})
+        rule, job = rule_of(path, benchmarks), read_benchmark(path)
+        runs = runs_in_benchmark(path) if rule == "train" else 1  # a job of several runs: a run's share of its time
+        jobs.setdefault(rule, []).append({**job, "s": job["s"] / runs, "cpu_time": job["cpu_time"] / runs})
     if not jobs:
         raise ValueError(f"{benchmarks}: no benchmark files (run the profile first: snakemake --config profile=NAME results=...)")
     rules = {}

@@ -385,9 +385,9 @@ def user_train_args(scene: UserScene, has_depth: bool, threads: int = 0) -> list
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m objnerf.workflow job-args PROFILE SPLIT RUN``: the overrides the workflow's
-    training job RUN of PROFILE passes to ``python -m objnerf.train`` (one thread), to time or
-    debug that one job by hand outside Snakemake, e.g.::
+    """``python -m objnerf.workflow job-args PROFILE SPLIT RUN``: the overrides the workflow trains
+    the run RUN of PROFILE with (one thread), to time or debug that one run by hand outside
+    Snakemake with ``python -m objnerf.train``, e.g.::
 
         python -m objnerf.train data=results/datasets/single-cup-r1.1/poses_ideal__masks_ideal \\
             out_dir=OUT $(python -m objnerf.workflow job-args study test cup_v100_d1_x0_s0_paper)
@@ -396,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = argparse.ArgumentParser(prog="python -m objnerf.workflow", description="The study's jobs, for use by hand.")
     commands = parser.add_subparsers(dest="command", required=True)
-    job = commands.add_parser("job-args", help="the overrides of one training job of a profile")
+    job = commands.add_parser("job-args", help="the overrides of one training run of a profile")
     job.add_argument("profile", help="a profile of objnerf/conf/profile, or a path to a profile YAML")
     job.add_argument("split", choices=["test", "train"], help="the split the run is scored on")
     job.add_argument("run", help="a run folder's name, e.g. cup_v100_d1_x0_s0_paper")

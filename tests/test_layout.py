@@ -33,7 +33,7 @@ FLOORS = [
     ("objnerf.workflow", "objnerf.job_resources", "objnerf.export", "objnerf.bench", "objnerf.bench_spread", "objnerf.bench_gpu"),
 ]
 TOP = len(FLOORS)
-PACKAGE_ROOTS = ("objnerf", "objnerf.train", "objnerf.evaluation")  # namespaces of several floors
+PACKAGE_ROOTS = ("objnerf", "objnerf.train", "objnerf.evaluation", "objnerf.train.batch")  # namespaces of several floors
 
 
 def module_name(path: Path) -> str:

@@ -231,10 +231,11 @@ def run_files(run: Path) -> dict[str, bytes]:
 
 def test_a_batch_trains_each_run_as_a_process_of_its_own_would(cup_close: Path, tmp_path: Path):
     """Two runs trained one after the other in one process (objnerf.train.batch; the second with
-    depth and another seed, so that anything the first left behind would show) write what two
-    processes write: the same metrics, renders and mesh, bit for bit; no checkpoint is left."""
+    depth, another seed and a smaller table, so that anything the first left behind would show)
+    write what two processes write: the same metrics, renders and mesh, bit for bit; no
+    checkpoint is left."""
     common = [f"data={cup_close}", "object=cup", "train.steps=60", "eval.max_views=1", "train.threads=1", *SMALL_TRAIN]
-    runs = [[*common, "seed=0", "train.depth=false"], [*common, "seed=1", "train.depth=true"]]
+    runs = [[*common, "seed=0", "train.depth=false"], [*common, "seed=1", "train.depth=true", "train.field.log2_table_size=12"]]
     batch = run_stage("objnerf.train.batch", *(shlex.join([*run, f"out_dir={tmp_path / 'batch' / str(i)}"])
                                                for i, run in enumerate(runs)))
     assert batch.returncode == 0, batch.stderr[-3000:]
@@ -245,8 +246,8 @@ def test_a_batch_trains_each_run_as_a_process_of_its_own_would(cup_close: Path, 
         batched, single = run_files(tmp_path / "batch" / str(i)), run_files(tmp_path / "alone" / str(i))
         assert sorted(batched) == sorted(single) and "mesh.ply" in single and "renders/0008_depth.npy" in single
         assert [name for name in single if batched[name] != single[name]] == [], f"run {i}"
-    second = json.loads((tmp_path / "batch" / "1" / "metrics.json").read_text())["phase_seconds"]
-    assert second["startup"] < 1.0  # its start is its config's composition alone: no imports
+    first, second = (json.loads((tmp_path / "batch" / i / "metrics.json").read_text())["phase_seconds"] for i in "01")
+    assert second["startup"] < first["startup"] / 2  # the second's start is its config's composition: no imports
     assert not list(tmp_path.rglob("*.checkpoint.pt"))
 
 
@@ -271,11 +272,17 @@ def test_a_batch_stopped_part_way_trains_only_what_was_left(tiny_dataset: Path, 
     assert (tmp_path / "second" / "metrics.json").exists() and not list(tmp_path.glob(".*.checkpoint.pt"))
 
 
-def test_a_batchs_bad_overrides_are_one_line():
-    result = run_stage("objnerf.train.batch", "data=x object=cup out_dir=y train.stpes=3")
+@pytest.mark.parametrize("second, key", [("out_dir=SECOND train.stpes=3", "overrides"), ("out_dir=SECOND train.steps=0", "train.steps"),
+                                         ("", "out_dir")])
+def test_a_batchs_bad_config_stops_it_before_any_training(tiny_dataset: Path, tmp_path: Path, second: str, key: str):
+    """A mistyped key, a bad value or a missing key in the second run: exit 2 and one line naming
+    the key and the run, before the first run trains."""
+    common, out = f"data={tiny_dataset} object=cup train.steps=5", tmp_path / "runs"
+    result = run_stage("objnerf.train.batch", f"{common} out_dir={out / 'first'}", f"{common} {second.replace('SECOND', str(out / 'second'))}")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: overrides:") and "train.stpes" in last and "run 1 of 1" in last, last
+    assert last.startswith(f"error: {key}:") and "run 2 of 2" in last, last
+    assert not out.exists(), "nothing trained, nothing written"
 
 def test_the_field_learning_rate_starts_boosted_and_joins_the_schedule(tiny_dataset: Path):
     """Each step's rate against the closed form lr * f^(k / K) * b^(1 - k / S) for k < S, where

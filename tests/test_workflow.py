@@ -277,7 +277,7 @@ def test_a_batch_is_runs_of_one_dataset_and_split_each_run_in_one():
         sizes = {}
         for batch in batches:
             sizes.setdefault((batch.dataset, batch.runs[0].split), []).append(len(batch.runs))
-        assert all(max(group) <= size and max(group) - min(group) <= 1 for group in sizes.values()), size
+        assert all(len(group) == -(-sum(group) // size) and max(group) - min(group) <= 1 for group in sizes.values()), size
         assert len({batch.name for batch in batches}) == len(batches)
     with pytest.raises(ValueError, match="at least 1"):
         study.train_batches(runs, 0)

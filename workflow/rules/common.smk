@@ -25,7 +25,8 @@ if workflow.is_main_process:  # not again in each job's own Snakemake on a clust
 def measured(rule_name, runs=1):
     """The cluster resources of the rule's jobs in this profile, from its measured benchmark files
     (objnerf/conf/resources.yaml): mem_mb grows with each retry (attempt 2 asks twice as much); a
-    training job of several runs asks for their runtimes' sum."""
+    training job of several runs asks for their runtimes' sum (memory and CPUs stay a run's: its
+    runs train one after another)."""
     job = job_resources(config["profile"], rule_name, RESOURCES)
     return {"mem_mb": lambda wildcards, attempt: job.mem_mb * attempt, "runtime": job.runtime * runs,
             "cpus_per_task": job.cpus_per_task}
@@ -65,12 +66,17 @@ def quoted(args):
     return " ".join(f"'{arg}'" for arg in args)
 
 
+def run_overrides(dataset, out_dir, split, run_name, threads):
+    """One run's overrides for objnerf.train.batch, as one shell word."""
+    return shlex.quote(shlex.join([f"data={dataset}", f"out_dir={out_dir}",
+                                   *study.train_args(split, run_name, PROFILE, threads)]))
+
+
 def batch_args(batch):
-    """The arguments of objnerf.train.batch for a batch of runs: each run's overrides as one shell
-    word (threads are known when the job starts: --cores caps them)."""
+    """The arguments of objnerf.train.batch for a batch of runs (threads are known when the job
+    starts: --cores caps them)."""
     def args(wildcards, threads):
-        return " ".join(shlex.quote(shlex.join([f"data={RESULTS / batch.dataset}", f"out_dir={RESULTS / run.run_dir}",
-                                                *study.train_args(run.split, Path(run.run_dir).name, PROFILE, threads)]))
+        return " ".join(run_overrides(RESULTS / batch.dataset, RESULTS / run.run_dir, run.split, Path(run.run_dir).name, threads)
                         for run in batch.runs)
     return args
 

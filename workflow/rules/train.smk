@@ -1,10 +1,11 @@
 # Stage 4: one NeRF per object and configuration, then its evaluation.
 #
-# By default (--config train_batch=4) a job trains up to 4 runs of one dataset and split in one
-# process (objnerf.train.batch), so that the imports are paid once a job. A rule's outputs are a
-# fixed list, so each batch is a rule of its own, train_0, train_1, ...: each writes its runs'
-# folders, one log and one benchmark file (named after its first run, +K for the K after it).
-# train_batch=1 is the rule train: a job a run.
+# A job trains up to train_batch runs (default 4) of one dataset and split, one after another in
+# one process (objnerf.train.batch), so that the imports are paid once a job. A rule's outputs are
+# a fixed list, so each batch is a rule of its own: train_000, train_001, ... in the order of
+# objnerf.workflow.train_batches (the numbers change with the profile's runs; each rule's log and
+# benchmark file are named after its first run, +K for the K runs after it). train_batch=1 is the
+# rule train, a job a run. Both run the same command, so switching between them retrains nothing.
 
 if TRAIN_BATCH == 1:
 
@@ -19,14 +20,14 @@ if TRAIN_BATCH == 1:
             RESULTS / "benchmarks" / "train" / "{scene}" / "{poses}__{masks}" / "{split}" / "{run}.tsv"
         params:
             python=PYTHON,
-            args=lambda wc, threads: quoted(study.train_args(wc.split, wc.run, PROFILE, threads)),
+            args=lambda wc, input, output, threads: run_overrides(input[0], output[0], wc.split, wc.run, threads),
         threads: measured_threads("train")
         resources:
             **measured("train"),
         conda:
             "../envs/objnerf.yaml"
         shell:
-            "{params.python:q} -m objnerf.train data={input:q} out_dir={output:q} {params.args} 2> {log:q}"
+            "{params.python:q} -m objnerf.train.batch {params.args} 2> {log:q}"
 
 else:
     for index, batch in enumerate(study.train_batches(RUNS, TRAIN_BATCH)):

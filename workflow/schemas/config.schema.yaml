@@ -23,7 +23,7 @@ properties:
     minimum: 1
     description: >-
       training runs of one dataset and split that one job trains, one after another in one process
-      (objnerf.train.batch): a process's start, about 1.5 s, is paid once a job; 1 gives a job a run
+      (objnerf.train.batch): a process's start, about 1.3 s, is paid once a job; 1 gives a job a run
     default: 4
   allow_mixed:
     type: boolean

@@ -11,16 +11,14 @@ once a run. Each run writes what ``python -m objnerf.train`` with the same overr
 for bit; in its ``metrics.json`` ``phase_seconds.startup`` is the process's start for the first
 run and the config's composition for the others.
 
-Each run's final checkpoint stays beside its folder until every run of the batch is written: a
-batch stopped part way and run again (Snakemake removes all of a failed job's outputs) trains only
-what was left and evaluates the rest again from its checkpoint. Bad input stops the batch at that
-run, with one line naming it and exit status 2, as the stage does.
+Every run's config is composed and checked before the first run trains. Each run's final
+checkpoint stays beside its folder until every run of the batch is written: a batch stopped part
+way and run again (Snakemake removes all of a failed job's outputs) trains only what was left and
+evaluates the rest again from its checkpoint. Bad input stops the batch with one line naming the
+run and exit status 2, as the stage does.
 """
 
 from __future__ import annotations
-
-if __name__ == "__main__":
-    import objnerf.startup  # noqa: F401  (first, as every stage's shim: see its docstring)
 
 import gc
 import shlex
@@ -28,32 +26,58 @@ import sys
 import time
 from pathlib import Path
 
+import torch
 from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from objnerf import provenance
 from objnerf.cli import compose, fail
 from objnerf.errors import ObjnerfError
-from objnerf.train.stage import checkpoint_path, summary, train_and_evaluate
+from objnerf.train.stage import check_config, checkpoint_path, summary, train_and_evaluate
 
 USAGE = 'usage: python -m objnerf.train.batch "RUN OVERRIDES" ["RUN OVERRIDES" ...] (one shell line of train overrides a run)'
 
 
-def run_batch(runs: list[list[str]], startup_seconds: float | None = None) -> list[Path]:
-    """Train and evaluate each run's overrides in turn; its folder is written before the next
-    starts. The checkpoints are removed once the last folder is written."""
-    written = []
+def compose_runs(runs: list[list[str]]) -> tuple[list[DictConfig], list[float]]:
+    """Every run's config and the seconds its composition took, all checked before the first run
+    trains: a typo in the last run stops the batch before any training."""
+    configs, seconds = [], []
     for index, overrides in enumerate(runs):
         which = f"run {index + 1} of {len(runs)}"
         clock = time.perf_counter()
         try:
             cfg = compose("train", overrides)
+            missing = sorted(OmegaConf.missing_keys(cfg))
         except (HydraException, OmegaConfBaseException) as err:  # an unknown key, a bad value
             raise ObjnerfError("overrides", f"{' '.join(str(err).split())} ({which}: {shlex.join(overrides)})") from None
-        composed = time.perf_counter() - clock
+        if missing:
+            raise ObjnerfError(missing[0], f"must be given ({which}: {shlex.join(overrides)})")
+        try:
+            check_config(cfg)
+        except ObjnerfError as err:
+            raise type(err)(err.where, f"{err.what} ({which}: out_dir={cfg.out_dir})") from None
+        configs.append(cfg)
+        seconds.append(time.perf_counter() - clock)
+    return configs, seconds
+
+
+def run_batch(runs: list[list[str]]) -> list[Path]:
+    """Train and evaluate each run's overrides in turn; its folder is written before the next
+    starts. The checkpoints are removed once the last folder is written."""
+    configs, composed = compose_runs(runs)
+    # a run's phase_seconds.startup: its composition; the first's, the process's start up to its training
+    age = provenance.process_age_seconds()
+    startups = [None if age is None else age - sum(composed[1:]), *composed[1:]]
+    threads = torch.get_num_threads()  # what train.threads=0 means for each run, whatever the last one set
+    written = []
+    for index, cfg in enumerate(configs):
+        which = f"run {index + 1} of {len(runs)}"
         print(f"{which}: {cfg.out_dir}", file=sys.stderr)
+        torch.set_num_threads(threads)
         try:
             # the last run's checkpoint would be removed at once: it is not kept
-            out_dir = train_and_evaluate(cfg, startup_seconds if index == 0 else composed, keep_checkpoint=index < len(runs) - 1)
+            out_dir = train_and_evaluate(cfg, startups[index], keep_checkpoint=index < len(runs) - 1)
         except ObjnerfError as err:
             raise type(err)(err.where, f"{err.what} ({which}: out_dir={cfg.out_dir})") from None
         written.append(out_dir)
@@ -70,20 +94,19 @@ def main(argv: list[str] | None = None) -> None:
         print(USAGE, file=sys.stderr)
         sys.exit(0 if args else 2)
     startup = sys.modules.get("objnerf.startup")
-    if startup is not None and startup.held:
+    from_shim = startup is not None and startup.held
+    if from_shim:
         startup.held = False  # as objnerf.cli.stage_main: the imports' objects stay out of later passes
         gc.enable()
         gc.freeze()
-    from objnerf import provenance
-
-    startup_seconds = provenance.process_age_seconds()
     try:
-        run_batch([shlex.split(arg) for arg in args], startup_seconds)
+        runs = [shlex.split(arg) for arg in args]
+    except ValueError as err:  # an unclosed quote
+        fail(f"overrides: {err}")
+    try:
+        run_batch(runs)
     except ObjnerfError as err:
         fail(str(err))
-    except ValueError as err:  # shlex: an unclosed quote
-        fail(f"overrides: {err}")
+    if from_shim:
+        gc.freeze()  # nor, at exit, the last run's
 
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,1 @@
+"""Several training runs in one process: :mod:`objnerf.train.batch.stage`."""
