@@ -130,8 +130,10 @@ def test_a_tiny_dag_end_to_end(tiny_dag_killed_and_rerun):
     assert sorted(str(results / "benchmarks" / "train" / f"{batch.name}.tsv") for batch in batches) == [str(t) for t in timings]
     assert sum(runs_in_benchmark(t) for t in timings) == len({row["run_dir"] for row in rows}) > len(timings)
     assert (results / "benchmarks" / "report.tsv").exists() and (results / "benchmarks" / "aggregate.tsv").exists()
-    again = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}", "-n")
-    assert "Nothing to be done" in again.stdout + again.stderr
+    for batch in (DEFAULT_TRAIN_BATCH, 1):  # a job a run runs the batches' command: nothing to train again
+        again = snakemake("--cores", "2", "reproduce_all", "--config", "profile=tiny", f"results={results}",
+                          f"train_batch={batch}", "-n")
+        assert "Nothing to be done" in again.stdout + again.stderr, (batch, again.stdout[-3000:])
 
 
 def _staging_folders(root: Path, pattern: str) -> list[Path]:
