@@ -7,11 +7,12 @@ on stderr and exit status 2 (no traceback; the stage has already removed anythin
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import gc
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from omegaconf import DictConfig
 
@@ -40,22 +41,29 @@ def stage_main(config_name: str) -> Callable[[Callable[[DictConfig], Any]], Call
                 fail(str(err))
 
         def main() -> None:
-            startup = sys.modules.get("objnerf.startup")
-            from_shim = startup is not None and startup.held
-            if from_shim:
-                # the imports are done (objnerf.startup held collection off for them): their
-                # objects stay out of every later pass, and so, at the end, do the run's
-                startup.held = False
-                gc.enable()
-                gc.freeze()
-            schemas.register()
-            hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(task)()
-            if from_shim:
-                gc.freeze()
+            with collection_after_imports():
+                schemas.register()
+                hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(task)()
 
         return main
 
     return decorate
+
+
+@contextlib.contextmanager
+def collection_after_imports() -> Iterator[None]:
+    """Around a stage's work, once its imports are done: where ``objnerf.startup`` held garbage
+    collection off for them, turn it back on with their objects kept out of every later pass
+    (``gc.freeze``), and at the end the work's too, so that the collector's pass at exit skips them."""
+    startup = sys.modules.get("objnerf.startup")
+    from_shim = startup is not None and startup.held
+    if from_shim:
+        startup.held = False
+        gc.enable()
+        gc.freeze()
+    yield
+    if from_shim:
+        gc.freeze()
 
 
 def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:

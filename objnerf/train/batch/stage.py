@@ -32,11 +32,16 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from objnerf import provenance
-from objnerf.cli import compose, fail
+from objnerf.cli import collection_after_imports, compose, fail
 from objnerf.errors import ObjnerfError
 from objnerf.train.stage import check_config, checkpoint_path, summary, train_and_evaluate
 
 USAGE = 'usage: python -m objnerf.train.batch "RUN OVERRIDES" ["RUN OVERRIDES" ...] (one shell line of train overrides a run)'
+
+
+def naming_the_run(err: ObjnerfError, which: str) -> ObjnerfError:
+    """The same error, its line ending with the run it came from."""
+    return type(err)(err.where, f"{err.what} ({which})")
 
 
 def compose_runs(runs: list[list[str]]) -> tuple[list[DictConfig], list[float]]:
@@ -56,7 +61,7 @@ def compose_runs(runs: list[list[str]]) -> tuple[list[DictConfig], list[float]]:
         try:
             check_config(cfg)
         except ObjnerfError as err:
-            raise type(err)(err.where, f"{err.what} ({which}: out_dir={cfg.out_dir})") from None
+            raise naming_the_run(err, f"{which}: out_dir={cfg.out_dir}") from None
         configs.append(cfg)
         seconds.append(time.perf_counter() - clock)
     return configs, seconds
@@ -79,7 +84,7 @@ def run_batch(runs: list[list[str]]) -> list[Path]:
             # the last run's checkpoint would be removed at once: it is not kept
             out_dir = train_and_evaluate(cfg, startups[index], keep_checkpoint=index < len(runs) - 1)
         except ObjnerfError as err:
-            raise type(err)(err.where, f"{err.what} ({which}: out_dir={cfg.out_dir})") from None
+            raise naming_the_run(err, f"{which}: out_dir={cfg.out_dir}") from None
         written.append(out_dir)
         print(summary(out_dir))
         gc.collect()  # the last run's field and optimisers, before the next one's are made
@@ -93,20 +98,13 @@ def main(argv: list[str] | None = None) -> None:
     if not args or any(arg in ("-h", "--help") for arg in args):
         print(USAGE, file=sys.stderr)
         sys.exit(0 if args else 2)
-    startup = sys.modules.get("objnerf.startup")
-    from_shim = startup is not None and startup.held
-    if from_shim:
-        startup.held = False  # as objnerf.cli.stage_main: the imports' objects stay out of later passes
-        gc.enable()
-        gc.freeze()
     try:
         runs = [shlex.split(arg) for arg in args]
     except ValueError as err:  # an unclosed quote
         fail(f"overrides: {err}")
-    try:
-        run_batch(runs)
-    except ObjnerfError as err:
-        fail(str(err))
-    if from_shim:
-        gc.freeze()  # nor, at exit, the last run's
+    with collection_after_imports():
+        try:
+            run_batch(runs)
+        except ObjnerfError as err:
+            fail(str(err))
 
